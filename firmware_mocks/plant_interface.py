@@ -2,8 +2,9 @@
 
 An emulator asks its plant for the state at a simulation time and turns it into its
 device's wire bytes. Every emulator reads the same plant, so all instruments tell one
-consistent story. The built-in :mod:`firmware_mocks.trajectory` implements it now; the
-full vehicle plant implements it later with the same fields.
+consistent story. :class:`firmware_mocks.plant.VehiclePlant` implements it (the simulated
+car of a scenario); :class:`firmware_mocks.trajectory.TrackTrajectory` is a closed-form
+stand-in for unit tests.
 """
 
 from __future__ import annotations

@@ -12,7 +12,6 @@ from firmware_mocks.faults import FaultSchedule
 from firmware_mocks.plant_interface import Plant
 from firmware_mocks.pty_link import PtyPort
 from firmware_mocks.serial_emulator import SerialEmulator
-from firmware_mocks.trajectory import TrackTrajectory
 from firmware_mocks.wtgahrs1 import FactorySettings, Wtgahrs1Device, Wtgahrs1Emulator
 from gateway.clock import Clock
 
@@ -49,6 +48,9 @@ class StackOptions:
     daq_channels: ChannelMap | None = None
     daq_noise_v: float = 0.0003
     daq_clock_error_ppm: float = 25.0
+    # The vehicle plant's scenario: a built-in name or a TOML path (None: the paper's
+    # track run, ``paper-track-40kmh``). Ignored when a plant is passed in.
+    scenario: str | None = None
 
 
 class MockStack:
@@ -59,7 +61,14 @@ class MockStack:
         self.clock = clock
         self.workdir = Path(workdir)
         self.options = options
-        self.plant: Plant = plant or TrackTrajectory(start_utc_ns=clock.now_ns())
+        if plant is None:
+            from firmware_mocks.plant import VehiclePlant
+            from firmware_mocks.scenario import load_scenario
+
+            # Plant time 0 is the clock's time 0, which is what emulators pass as t_s.
+            plant = VehiclePlant(load_scenario(options.scenario or "paper-track-40kmh"),
+                                 start_utc_ns=clock.to_utc_ns(0))
+        self.plant: Plant = plant
         self.emulators: dict[str, SerialEmulator] = {}
 
     def start(self) -> dict[str, str]:

@@ -1,8 +1,10 @@
 """A simple built-in trajectory: constant speed laps of an athletic-track oval.
 
 Two straights joined by two semicircles, mapped to latitude/longitude on a local tangent
-plane around an origin. It stands in for the vehicle plant until that exists, and
-implements the same :class:`~firmware_mocks.plant_interface.Plant` interface.
+plane around an origin. :class:`OvalTrack` is also the geometry of the vehicle plant
+(:mod:`firmware_mocks.plant`); :class:`TrackTrajectory` stays as a simple, closed-form
+:class:`~firmware_mocks.plant_interface.Plant` for emulator unit tests that want
+constant values.
 """
 
 from __future__ import annotations

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from drivers.daq import stream_protocol as sp
-from firmware_mocks.trajectory import TrackTrajectory
+from firmware_mocks.plant import VehiclePlant
+from firmware_mocks.scenario import parse_scenario
 from tests.integration.conftest import cat, wait_for_ports
 
 pytestmark = pytest.mark.integration
@@ -17,14 +18,29 @@ pytestmark = pytest.mark.integration
 SPEEDUP = "3"
 ONLY_DAQ = "[devices.wtgahrs1]\nenabled = false\n[devices.nmea]\nenabled = false\n" \
            "[devices.can]\nenabled = false\n"
+# The car parked in steady sun with calm air: the plant's values hold still, so the sensor
+# chain can be checked to its quantisation, not to how fast the plant moves.
+PARKED = """
+[driver]
+target_speed_kmh = 0.0
+speed_wander = 0.0
+[weather]
+wind_gust_m_s = 0.0
+irradiance_wander = 0.0
+[track]
+undulation_m = 0.0
+shade = []
+"""
 
 
 def _gateway(procs, tmp_path, *faults: str, duration: str = "15"):
     car = tmp_path / "car.toml"
     car.write_text(ONLY_DAQ)
+    scenario = tmp_path / "parked.toml"
+    scenario.write_text(PARKED)
     ports_file = tmp_path / "ports.json"
     emu = procs.start("emulate", "-c", str(car), "--ports", str(ports_file), "--dir",
-                      str(tmp_path / "dev"), "--speedup", SPEEDUP,
+                      str(tmp_path / "dev"), "--speedup", SPEEDUP, "--scenario", str(scenario),
                       *[a for f in faults for a in ("--fault", f)])
     ports = wait_for_ports(ports_file, emu)
     assert set(ports) == {"daq"}
@@ -65,36 +81,45 @@ def test_values_timing_and_an_overrun_segment(procs, tmp_path):
                  and r["data"]["devices"]["daq"].get("last_event"))
     ev = first["data"]["devices"]["daq"]["last_event"]
     assert 0 <= first["t_ns"] - ev["t_ns"] < 0.5e9
-    # Engineering values against the plant the emulator was fed (constant once cruising).
-    truth_p = TrackTrajectory().power(30.0)
-    truth_e = TrackTrajectory().environment(30.0)
-    cruise = [r for r in records if r["t_ns"] >= volts[-1]["t_ns"] - 3e9]  # last 3 s: t > 11 s
+    # Engineering values against the plant the emulator was fed: the car parked, so each
+    # value stays within a narrow band over the run (the array still warms up slowly).
+    plant = VehiclePlant(parse_scenario(PARKED, source="parked"))
+    window = [k / 10 for k in range(0, 600)]  # the first minute of plant time: the run
+
+    def band(values, margin):
+        return pytest.approx((min(values) + max(values)) / 2,
+                             abs=(max(values) - min(values)) / 2 + margin)
+
+    power = [plant.power(t) for t in window]
+    env = [plant.environment(t) for t in window]
+    cruise = [r for r in records if r["t_ns"] >= volts[-1]["t_ns"] - 3e9]  # the last 3 s
     bus = [r["data"] for r in cruise if r["topic"] == "/power/bus"]
     assert len(bus) >= 20
-    # Tolerance: quantisation (76 µV half LSB) + noise (0.3 mV / √20) through the gains.
-    assert np.mean([b["voltage_v"] for b in bus]) == pytest.approx(truth_p.bus_voltage_v,
-                                                                   abs=0.01)
-    assert all(b["voltage_v"] == pytest.approx(truth_p.bus_voltage_v, abs=0.02) for b in bus)
-    assert all(b["current_a"] == pytest.approx(truth_p.bus_current_a, abs=0.01) for b in bus)
+    # Margins: quantisation (76 µV half LSB) + noise (0.3 mV / √20) through the gains.
+    v_band = band([p.bus_voltage_v for p in power], 0.02)
+    assert np.mean([b["voltage_v"] for b in bus]) == v_band
+    assert all(b["voltage_v"] == v_band for b in bus)
+    i_band = band([p.bus_current_a for p in power], 0.01)
+    assert all(b["current_a"] == i_band for b in bus)
     assert all(b["out_of_range"] == [] for b in bus)
     pv = [r["data"] for r in cruise if r["topic"] == "/power/pv"]
-    assert all(p["current_a"] == pytest.approx(truth_p.pv_current_a, abs=0.01) for p in pv)
+    pv_band = band([p.pv_current_a for p in power], 0.01)
+    assert pv and all(p["current_a"] == pv_band for p in pv)
     temp = [r["data"] for r in cruise if r["topic"] == "/env/temperature"]
-    assert all(t["celsius"] == pytest.approx(truth_e.ambient_temp_c, abs=0.02) for t in temp)
-    assert all(t["array_celsius"] == pytest.approx(truth_e.array_temp_c, abs=0.02)
-               for t in temp)
+    assert temp and all(t["celsius"] == band([e.ambient_temp_c for e in env], 0.02)
+                        for t in temp)
+    assert all(t["array_celsius"] == band([e.array_temp_c for e in env], 0.02) for t in temp)
     wind = [r["data"] for r in cruise if r["topic"] == "/env/wind"]
-    assert all(w["speed_m_s"] == pytest.approx(truth_e.wind_speed_m_s, abs=0.005) for w in wind)
+    assert wind and all(w["speed_m_s"] == band([e.wind_speed_m_s for e in env], 0.005)
+                        for w in wind)
     tires = [r["data"] for r in cruise if r["topic"] == "/tire/pressure"]
     assert tires and all(t[w] == pytest.approx(2.5, abs=0.005) for t in tires
                          for w in ("fl", "fr", "rl", "rr"))
     light = [r["data"] for r in cruise if r["topic"] == "/env/light"]
-    assert all(x["out_of_range"] == ["lux", "irradiance_w_m2"] for x in light)  # full sun
-    # During the run-up the bus current exceeds the KXK-36's 50 A: flagged, not clipped away.
-    ramp = [r["data"] for r in records if r["topic"] == "/power/bus"
-            and "current_a" in r["data"]["out_of_range"]]
-    assert ramp and all(b["current_a"] <= 50.0 for b in ramp)  # the input cannot show more
-    assert any(b["current_a"] == pytest.approx(50.0, abs=0.01) for b in ramp)
+    # Full sun is above the RS-GZ-V05-2's 65 535 lx: flagged, never clipped away silently.
+    assert min(e.illuminance_lux for e in env) > 65_535
+    assert light and all(x["out_of_range"] == ["lux", "irradiance_w_m2"] for x in light)
+    assert all(x["lux"] <= 65_535.0 * 1.001 for x in light)  # the input cannot show more
 
 
 def test_replug_recovers_without_restarting_the_gateway(procs, tmp_path):
