@@ -1,0 +1,140 @@
+"""The shadow twin: records in, /twin/* out; hot-swap; accuracy on three scenarios."""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import pytest
+
+from tests.twin_runtime.streams import config_for, run_twin, scenario_records, synthetic_records
+from twin_runtime.config import TwinConfig
+from twin_runtime.model import default_model
+from twin_runtime.twin import Twin
+
+ENERGY_FIELDS = {"measured_consumed_kwh", "twin_consumed_kwh", "measured_solar_kwh",
+                 "twin_solar_kwh", "consumed_error_pct", "solar_error_pct"}
+STATE_FIELDS = {"speed_m_s", "pv_power_w", "motor_power_w", "bus_current_a", "soc",
+                "battery_voltage_v"}
+
+
+def test_publishes_state_energy_params_at_1hz() -> None:
+    tw = Twin()
+    out = []
+    for rec in synthetic_records(30.0):
+        out.extend(tw.on_record(*rec))
+    states = [r for r in out if r[0] == "/twin/state"]
+    energies = [r for r in out if r[0] == "/twin/energy"]
+    params = [r for r in out if r[0] == "/twin/params"]
+    assert len(states) == len(energies) == 30
+    assert all(b[1] - a[1] == 1_000_000_000 for a, b in itertools.pairwise(states))
+    assert set(states[-1][2]) == STATE_FIELDS and set(energies[-1][2]) == ENERGY_FIELDS
+    assert len(params) == 3  # every 10 s
+    p = params[-1][2]
+    for key in ("road_load_n", "lux_per_w_m2", "battery_r_ohm", "aux_power_w", "lux_clipped",
+                "irradiance_source", "model_id"):
+        assert key in p
+    assert tw.input_topics >= {"/power/bus", "/power/pv", "/env/light", "/gps/velocity"}
+
+
+def test_measured_energy_is_eq15_of_the_records() -> None:
+    tw = Twin()
+    for rec in synthetic_records(600.0, bus_power_w=2100.0, pv_power_w=650.0):
+        tw.on_record(*rec)
+    e = tw.energy()
+    assert e["measured_consumed_kwh"] == pytest.approx(2100 * 600 / 3.6e6, rel=1e-9)
+    assert e["measured_solar_kwh"] == pytest.approx(650 * 600 / 3.6e6, rel=1e-9)
+    # adapted to a steady drive, the twin's prediction closes on the measurement
+    assert abs(e["consumed_error_pct"]) < 2.0
+    assert abs(e["solar_error_pct"]) < 2.0
+
+
+def test_errors_null_until_nontrivial_and_bad_records_ignored() -> None:
+    tw = Twin()
+    out = tw.on_record("/power/bus", 0, {"voltage_v": 100.0, "current_a": 1.0, "power_w": 100.0})
+    assert out == []
+    tw.on_record("/gps/velocity", 500_000_000, {"speed_m_s": None, "course_deg": None})
+    tw.on_record("/env/light", 600_000_000, {"lux": "bright"})
+    tw.on_record("/unknown/topic", 700_000_000, {"x": 1})
+    out = tw.on_record("/power/bus", 1_000_000_000, {"voltage_v": 100.0, "current_a": 1.0,
+                                                     "power_w": 100.0})
+    energy = next(d for t, _, d in out if t == "/twin/energy")
+    assert energy["consumed_error_pct"] is None and energy["solar_error_pct"] is None
+
+
+def test_clipped_lux_is_flagged_and_not_trusted() -> None:
+    tw = Twin()
+    for rec in synthetic_records(120.0, lux=65535.0, pv_power_w=800.0):
+        tw.on_record(*rec)
+    p = tw.params()
+    assert p["lux_clipped"] is True and p["irradiance_source"] == "pv"
+    assert p["lux_updates"] == 0  # the factor never learns from a saturated reading
+    assert tw.state()["pv_power_w"] == pytest.approx(800.0, rel=0.02)
+    hold = Twin(TwinConfig(clipped_irradiance="hold"))
+    for rec in synthetic_records(60.0, lux=65535.0, pv_power_w=800.0):
+        hold.on_record(*rec)
+    assert hold.params()["irradiance_source"] == "hold"
+    assert hold.params()["irradiance_w_m2"] == pytest.approx(65535.0 / 110.0)
+
+
+def test_swap_model_keeps_state_and_integrals() -> None:
+    recs = list(synthetic_records(120.0))
+    tw = Twin()
+    for rec in recs[: len(recs) // 2]:
+        tw.on_record(*rec)
+    before = tw.energy()
+    soc = tw.state()["soc"]
+    tw.swap_model(default_model().with_id("pushed-1"))
+    assert tw.energy() == before and tw.state()["soc"] == soc
+    for rec in recs[len(recs) // 2:]:
+        tw.on_record(*rec)
+    assert tw.params()["model_id"] == "pushed-1"
+    assert tw.energy()["measured_consumed_kwh"] > before["measured_consumed_kwh"]
+
+
+def test_long_gap_does_not_spin() -> None:
+    tw = Twin()
+    tw.on_record("/power/bus", 0, {"voltage_v": 100.0, "current_a": 10.0, "power_w": 1000.0})
+    out = tw.on_record("/power/bus", 3600 * 10**9,
+                       {"voltage_v": 100.0, "current_a": 10.0, "power_w": 1000.0})
+    assert len([r for r in out if r[0] == "/twin/state"]) <= 61
+
+
+SCENARIOS = [("paper-track-40kmh", 1800.0, 1.5), ("heavy-wide-track", 1200.0, 3.0),
+             ("cloudy-windy", 1200.0, 3.0)]
+
+
+@pytest.mark.parametrize(("name", "duration_s", "limit_pct"), SCENARIOS)
+def test_shadow_accuracy(name: str, duration_s: float, limit_pct: float) -> None:
+    """Issue #8 targets: consumed ≤ 1.5 % (paper) / ≤ 3 % (unseen) after 5 min; solar ≤ 2 %."""
+    records, plant, scenario = scenario_records(name, duration_s)
+    tw = run_twin(records, config_for(scenario))
+    e, warm = tw.energy(), tw.energy_after_warmup()
+    assert warm is not None
+    truth = plant.totals(duration_s)  # type: ignore[attr-defined]
+    print(f"\n{name} ({duration_s:.0f} s): consumed measured {e['measured_consumed_kwh']:.4f} "
+          f"twin {e['twin_consumed_kwh']:.4f} kWh, error {e['consumed_error_pct']:+.2f} % "
+          f"(after 5 min {warm['consumed_error_pct']:+.2f} %); solar measured "
+          f"{e['measured_solar_kwh']:.4f} twin {e['twin_solar_kwh']:.4f} kWh, error "
+          f"{e['solar_error_pct']:+.2f} % (after 5 min {warm['solar_error_pct']:+.2f} %); "
+          f"plant truth {truth.consumed_kwh:.4f}/{truth.solar_kwh:.4f} kWh")
+    assert e["measured_consumed_kwh"] == pytest.approx(truth.consumed_kwh, rel=0.01)
+    assert abs(warm["consumed_error_pct"]) <= limit_pct
+    if name == "paper-track-40kmh":
+        assert abs(e["consumed_error_pct"]) <= limit_pct
+    assert abs(e["solar_error_pct"]) <= 2.0
+    assert abs(warm["solar_error_pct"]) <= 2.0
+    p = tw.params()
+    assert all(math.isfinite(p[k]) for k in ("road_load_n", "lux_per_w_m2", "battery_r_ohm"))
+
+
+def test_pack_rescaled_when_first_voltage_is_out_of_range() -> None:
+    tw = Twin()
+    for rec in synthetic_records(10.0, voltage_v=120.0):
+        tw.on_record(*rec)
+    assert tw.params()["pack_cells_assumed"] == round(120.0 / 3.95)
+    assert 0.5 < tw.state()["soc"] < 0.95
+    ok = Twin()
+    for rec in synthetic_records(10.0, voltage_v=100.0):
+        ok.on_record(*rec)
+    assert ok.params()["pack_cells_assumed"] is None

@@ -1,0 +1,538 @@
+"""The shadow-mode twin: steps on the car's records and publishes /twin/* records.
+
+Each twin step (default 1 s of record time) closes an interval: the inputs averaged over it
+(speed, IMU acceleration, pitch and yaw rate, wind, temperature, lux) drive the load, motor,
+PV and battery models, which *predict* bus and array power for that interval; only then are
+the learners updated with the interval's measurements (one-step-ahead, so the prediction
+never contains the measurement it is judged against).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import math
+from collections.abc import Callable
+
+from twin_runtime.adaptation import (
+    LuxFactorLearner,
+    ResistanceLearner,
+    RoadLoadLearner,
+    ScalarRls,
+)
+from twin_runtime.battery import (
+    CELL_NOMINAL_V,
+    BatteryState,
+    EcmParams,
+    current_for_power,
+    ecm_step,
+)
+from twin_runtime.config import TwinConfig
+from twin_runtime.energy import EnergyAccount
+from twin_runtime.load import G_M_S2, aero_force_n, aero_force_oval_n, cornering_force_n
+from twin_runtime.model import TwinModel, default_model
+from twin_runtime.motor import Motor, default_map
+from twin_runtime.pv import C_TO_K, ArrayParams, cell_temperature, mpp
+from twin_runtime.svr import VoltageModel
+
+__all__ = ["Twin", "TwinConfig", "TwinModel"]
+
+log = logging.getLogger(__name__)
+
+Record = tuple[str, int, dict]
+_MAX_CATCH_UP_STEPS = 60
+
+
+class _Acc:
+    """Sum and count of one input over the open interval, with the last value held."""
+
+    __slots__ = ("last", "n", "s")
+
+    def __init__(self, last: float | None = None) -> None:
+        self.s = 0.0
+        self.n = 0
+        self.last = last
+
+    def add(self, x: float) -> None:
+        x = float(x)
+        self.s += x
+        self.n += 1
+        self.last = x
+
+    def take(self) -> float | None:
+        """Mean over the interval (or the held last value) and reset."""
+        if self.n:
+            m = self.s / self.n
+            self.s = 0.0
+            self.n = 0
+            return m
+        return self.last
+
+
+class Twin:
+    """The hybrid twin in shadow mode; see :meth:`on_record`.
+
+    Thread-agnostic: it holds no locks and starts no threads; call it from one thread.
+    """
+
+    def __init__(self, config: TwinConfig | None = None, model: TwinModel | None = None
+                 ) -> None:
+        self.config = cfg = config or TwinConfig()
+        self.model = model or default_model()
+        self._load = cfg.road_load_params()
+        self._array = ArrayParams.from_area(cfg.pv_area_m2, m_parallel=cfg.pv_strings)
+        self._apply_model(self.model)
+        acfg = cfg.adaptation()
+        seed_f0 = (self.model.road_load_seed_n if self.model.road_load_seed_n is not None
+                   else cfg.crr * cfg.mass_kg * G_M_S2)
+        m = self.model
+        self._road = RoadLoadLearner(
+            seed_f0, acfg,
+            m.torque_loss_seed_w_nm2 if m.torque_loss_seed_w_nm2 is not None else 0.0,
+            m.cornering_factor_seed if m.cornering_factor_seed is not None else 1.0)
+        k0 = self.model.lux_per_w_m2_seed or cfg.lux_per_w_m2
+        self._lux = LuxFactorLearner(k0, acfg)
+        self._res = ResistanceLearner(self._ecm.r0_ohm, acfg)
+        self._aux = ScalarRls(cfg.aux_power_w, 50.0**2, 0.99, 200.0**2, 0.0, 2000.0)
+        self.energy_account = EnergyAccount(cfg.warmup_s)
+        # inputs over the open interval
+        self._speed_gps = _Acc()
+        self._speed_motor = _Acc()
+        self._accel_x = _Acc()
+        self._pitch = _Acc()
+        self._gyro_z = _Acc()
+        self._wind = _Acc(0.0)
+        self._temp = _Acc(25.0)
+        self._lux_in = _Acc()
+        self._bus_p = _Acc()
+        self._bus_v = _Acc()
+        self._pv_p = _Acc()
+        self._motor_p = _Acc()
+        self._course: tuple[float, float] | None = None  # (t_s, deg) for yaw-rate fallback
+        self._course_rate = _Acc(0.0)
+        self._course_deg: float | None = None
+        self._alt: tuple[float, float] | None = None  # (distance m, altitude m)
+        self._gps_grade = 0.0
+        self._distance_m = 0.0
+        self._bus_i_max = 0.0
+        self._bus_clipped_steps = 0
+        self._pack_cells_assumed: int | None = None
+        self._steps = 0
+        # step clock and state
+        self._t0_ns: int | None = None
+        self._next_step_ns = 0
+        self._step_ns = round(cfg.step_s * 1e9)
+        self._next_params_ns = 0
+        self._prev_speed: float | None = None
+        self._battery: BatteryState | None = None
+        self._lp: list[float] = []
+        self._g_est: float | None = None
+        self._t_cell_c: float | None = None
+        self._a_cell = 1.0 - math.exp(-cfg.step_s / cfg.array_time_constant_s)
+        self._pv_meas_prev: float | None = None
+        self._irr_source = "none"
+        self._lux_clipped = False
+        self._state: dict = {}
+        self._handlers: dict[str, Callable[[dict], None]] = {
+            "/power/bus": self._on_bus, "/power/pv": self._on_pv,
+            "/env/light": self._on_light, "/env/temperature": self._on_temp,
+            "/env/wind": self._on_wind, "/gps/velocity": self._on_gps_velocity,
+            "/gps/fix": self._on_gps_fix, "/imu/gyro": self._on_gyro,
+            "/imu/accel": self._on_accel, "/imu/attitude": self._on_attitude,
+            "/motor/state": self._on_motor,
+        }
+        self._t_rec_s = 0.0
+
+    @property
+    def input_topics(self) -> frozenset[str]:
+        """The topics the twin reads (to subscribe with)."""
+        return frozenset(self._handlers)
+
+    # -- model ------------------------------------------------------------------------------
+    def _apply_model(self, model: TwinModel) -> None:
+        cfg = self.config
+        self._motor = Motor(efficiency_map=model.motor_map or default_map(
+            max_torque_nm=cfg.motor_max_torque_nm), max_torque_nm=cfg.motor_max_torque_nm,
+            regen=cfg.regen)
+        self._ecm: EcmParams = model.ecm or EcmParams.for_pack(cfg.battery_kwh,
+                                                              cfg.battery_nominal_v)
+        vm: VoltageModel | None = model.voltage_model
+        self._vmodel = vm if vm is not None and vm.variant == "residual" else None
+
+    def swap_model(self, model: TwinModel) -> None:
+        """Hot-swap the fitted parts; SOC, RC state, learners and energy integrals are kept."""
+        self._apply_model(model)
+        self.model = model
+        log.info("twin model swapped to %s", model.model_id)
+
+    # -- records in -------------------------------------------------------------------------
+    def on_record(self, topic: str, t_ns: int, data: dict) -> list[Record]:
+        """Feed one record; returns the /twin/* records due (possibly none)."""
+        out: list[Record] = []
+        if self._t0_ns is None:
+            self._t0_ns = t_ns
+            self._next_step_ns = t_ns + self._step_ns
+            self._next_params_ns = t_ns
+        elif t_ns >= self._next_step_ns:
+            n = 0
+            while t_ns >= self._next_step_ns:
+                if n >= _MAX_CATCH_UP_STEPS:  # a long gap: skip ahead, integrators bridge it
+                    gap = (t_ns - self._next_step_ns) // self._step_ns
+                    self._next_step_ns += gap * self._step_ns
+                out.extend(self._step(self._next_step_ns))
+                self._next_step_ns += self._step_ns
+                n += 1
+        h = self._handlers.get(topic)
+        if h is not None:
+            self._t_rec_s = (t_ns - self._t0_ns) * 1e-9
+            # a null or malformed field: that input simply holds its last value
+            with contextlib.suppress(TypeError, ValueError, KeyError):
+                h(data)
+        return out
+
+    def _on_bus(self, d: dict) -> None:
+        v = d.get("voltage_v")
+        p = d.get("power_w")
+        i = d.get("current_a")
+        if i is not None and i > self._bus_i_max:
+            self._bus_i_max = i
+        if p is None:
+            p = v * i
+        self._bus_p.add(p)
+        if v is not None:
+            self._bus_v.add(v)
+        self.energy_account.measured_consumed.add(self._t_rec_s, p)
+
+    def _on_pv(self, d: dict) -> None:
+        p = d.get("power_w")
+        if p is None:
+            v = self._bus_v.last
+            p = d["current_a"] * v if v is not None else None
+        if p is not None:
+            self._pv_p.add(p)
+            self.energy_account.measured_solar.add(self._t_rec_s, p)
+
+    def _on_light(self, d: dict) -> None:
+        self._lux_in.add(float(d["lux"]))
+
+    def _on_temp(self, d: dict) -> None:
+        self._temp.add(float(d["celsius"]))
+
+    def _on_wind(self, d: dict) -> None:
+        self._wind.add(float(d["speed_m_s"]))
+
+    def _on_gps_velocity(self, d: dict) -> None:
+        v = d["speed_m_s"]
+        if v is not None:
+            self._speed_gps.add(v)
+        c = d.get("course_deg")
+        if c is not None and v is not None and v > 1.0:
+            self._course_deg = c
+            t = self._t_rec_s
+            if self._course is not None and t > self._course[0]:
+                dc = (c - self._course[1] + 180.0) % 360.0 - 180.0
+                self._course_rate.add(math.radians(dc) / (t - self._course[0]))
+            self._course = (t, c)
+
+    def _on_gps_fix(self, d: dict) -> None:
+        alt = d.get("altitude")
+        if alt is None:
+            return
+        if self._alt is None:
+            self._alt = (self._distance_m, alt)
+            return
+        ds = self._distance_m - self._alt[0]
+        if ds >= 20.0:
+            self._gps_grade = math.atan2(alt - self._alt[1], ds)
+            self._alt = (self._distance_m, alt)
+
+    def _on_gyro(self, d: dict) -> None:
+        self._gyro_z.add(d["z_rad_s"])
+
+    def _on_accel(self, d: dict) -> None:
+        self._accel_x.add(d["x_m_s2"])
+
+    def _on_attitude(self, d: dict) -> None:
+        self._pitch.add(d["pitch_deg"])
+
+    def _on_motor(self, d: dict) -> None:
+        v = d.get("speed_m_s")
+        if v is None and d.get("speed_rpm") is not None:
+            v = d["speed_rpm"] * 2.0 * math.pi / 60.0 * self.config.wheel_radius_m
+        if v is not None:
+            self._speed_motor.add(abs(v))
+        u, i = d.get("bus_voltage_v"), d.get("bus_current_a")
+        if u is not None and i is not None:
+            self._motor_p.add(u * i)
+
+    # -- the step ---------------------------------------------------------------------------
+    def _step(self, t_ns: int) -> list[Record]:
+        cfg = self.config
+        dt = cfg.step_s
+        t_s = (t_ns - self._t0_ns) * 1e-9  # type: ignore[operator]
+        # inputs averaged over the closed interval
+        v = self._speed_gps.take()
+        vm = self._speed_motor.take()
+        if v is None:
+            v = vm if vm is not None else 0.0
+        v = max(0.0, v)
+        v_prev = self._prev_speed if self._prev_speed is not None else v
+        self._prev_speed = v
+        self._distance_m += v * dt
+        pitch_deg = self._pitch.take()
+        grade = math.radians(pitch_deg) if pitch_deg is not None else self._gps_grade
+        ax = self._accel_x.take()
+        # IMU specific force along x = a + g·sin θ; fall back to the speed derivative
+        accel = ax - G_M_S2 * math.sin(grade) if ax is not None else (v - v_prev) / dt
+        yaw = self._gyro_z.take()
+        cr = self._course_rate.take()
+        if yaw is None:
+            yaw = cr or 0.0
+        wind = self._wind.take() or 0.0
+        temp_c = self._temp.take()
+        temp_c = 25.0 if temp_c is None else temp_c
+        lux = self._lux_in.take()
+        bus_p = self._bus_p.take()
+        bus_v = self._bus_v.take()
+        pv_p = self._pv_p.take()
+        motor_p = self._motor_p.take()
+
+        # --- prediction with the current parameters (before any learning on this interval)
+        load = self._load
+        f0 = self._road.value_n if v > 0.05 else 0.0
+        if cfg.wind_is_headwind:
+            aero = aero_force_n(v, wind, load.cda_m2, load.rho_kg_m3) if v > 0.05 else 0.0
+        else:
+            aero = aero_force_oval_n(v, wind, load.cda_m2, load.rho_kg_m3) if v > 0.05 else 0.0
+        f_known = (aero + load.mass_kg * G_M_S2 * math.sin(grade)
+                   + load.rotating_mass_factor * load.mass_kg * accel)
+        f_corner = cornering_force_n(load.mass_kg, v, yaw, load.cornering_stiffness_per_rad)
+        # heading-dependent drag of a wind from a direction the sensor does not give
+        course = self._course_deg
+        if course is not None and v > 0.05 and wind > 0.0:
+            k_w = load.rho_kg_m3 * load.cda_m2 * v * wind
+            psi = math.radians(course)
+            w_cos, w_sin = k_w * math.cos(psi), k_w * math.sin(psi)
+        else:
+            w_cos = w_sin = 0.0
+        wa, wb = self._road.wind_components
+        force = (f0 + f_known + self._road.cornering_factor * f_corner
+                 + wa * w_cos + wb * w_sin)
+        r = cfg.wheel_radius_m
+        omega = v / r
+        torque = force * r
+        motor = self._motor
+        p_motor = motor.input_power_w(torque, omega)
+        if torque > 0.0 and p_motor > 0.0:
+            p_motor = max(0.0, p_motor + self._road.torque_loss_w_nm2 * torque * torque)
+        aux = self._aux.theta
+        p_bus_twin = p_motor + aux
+
+        # cell temperature lags irradiance by minutes (C.5): first order on the estimate
+        if self._t_cell_c is None:
+            self._t_cell_c = temp_c
+        t_cell = self._t_cell_c + C_TO_K
+        g = self._irradiance(lux, t_cell)
+        if g is not None and g > 0.0:
+            p_pv_twin = mpp(self._array, g, t_cell)[0] * cfg.pv_system_efficiency
+        else:
+            p_pv_twin = 0.0
+        t_ss = cell_temperature(g or 0.0, temp_c, wind, v)
+        self._t_cell_c += (t_ss - self._t_cell_c) * self._a_cell
+        slope = p_pv_twin / g if g else 0.0
+
+        # battery: ECM driven by the twin's own predicted power balance
+        if self._battery is None:
+            self._battery = BatteryState(self._initial_soc(bus_v))
+            self._lp = [0.0, 0.0, 0.0]
+        st = self._battery
+        p_batt = p_bus_twin - p_pv_twin
+        r0 = self._res.r_ohm
+        i_batt = current_for_power(self._ecm, st, p_batt, temp_c, r0)
+        v_batt = self._ecm.ocv(st.soc) - st.u1_v - i_batt * r0 + self._res.offset_v
+        if self._vmodel is not None:
+            lp = self._lp
+            v_batt += self._vmodel.regressor.predict_one(
+                (st.soc, temp_c, i_batt, lp[0], lp[1], lp[2]))
+        u_bus = bus_v if bus_v is not None else v_batt
+        bus_i = p_bus_twin / u_bus if u_bus > 1.0 else 0.0
+
+        # --- energy
+        acct = self.energy_account
+        acct.twin_consumed.add(t_s, p_bus_twin)
+        acct.twin_solar.add(t_s, p_pv_twin)
+        acct.tick(t_s)
+
+        # --- learning on this interval's measurements
+        bus_clipped = self._bus_i_max >= cfg.bus_current_max_a * 0.99
+        self._bus_i_max = 0.0
+        if bus_clipped:  # the current sensor saturated: its power is a lower bound only
+            bus_p = None
+            self._bus_clipped_steps += 1
+        self._steps += 1
+        if cfg.adapt_aux and bus_p is not None:
+            if motor_p is not None:
+                self._aux.update(1.0, bus_p - motor_p)
+            elif v < 0.3 and abs(accel) < 0.1:
+                self._aux.update(1.0, bus_p)
+        drive_meas = motor_p if motor_p is not None else (
+            bus_p - aux if bus_p is not None else None)
+        # near the torque limit (a full-throttle ramp) the car is in a regime the cruise
+        # parameters do not describe: no learning there
+        saturated = drive_meas is not None and omega > 0.0 and (
+            torque > 0.9 * cfg.motor_max_torque_nm
+            or drive_meas * motor.efficiency(torque, omega) / omega
+            > 0.9 * cfg.motor_max_torque_nm)
+        if cfg.adapt_road_load and drive_meas is not None and not saturated and self._road.gate(
+                v, accel, grade, drive_meas):
+            v_over_eta = v / motor.efficiency(torque, omega)
+            self._road.update(drive_meas, f_known * v_over_eta, v_over_eta, torque, f_corner,
+                              w_cos, w_sin)
+        if cfg.adapt_lux and lux is not None and pv_p is not None and slope > 0 and \
+                self._lux.gate(lux, pv_p):
+            self._lux.update(lux, slope, pv_p)
+        self._pv_meas_prev = pv_p
+        # battery measured side: SOC by Coulomb counting the measured current when known
+        i_meas = None
+        if bus_p is not None and bus_v is not None and bus_v > 1.0:
+            i_meas = (bus_p - (pv_p or 0.0)) / bus_v
+            if cfg.adapt_resistance:
+                self._res.update(self._ecm.ocv(st.soc) - st.u1_v, i_meas, bus_v)
+        i_step = i_meas if i_meas is not None else i_batt
+        self._battery = ecm_step(self._ecm, st, i_step, dt)
+        if self._vmodel is not None:
+            taus = self._vmodel.lowpass_taus_s
+            for k in range(3):
+                a = math.exp(-dt / taus[k])
+                self._lp[k] = self._lp[k] * a + (1.0 - a) * i_step
+
+        self._state = {"speed_m_s": v, "pv_power_w": p_pv_twin, "motor_power_w": p_motor,
+                       "bus_current_a": bus_i, "soc": self._battery.soc,
+                       "battery_voltage_v": v_batt}
+        out: list[Record] = [("/twin/state", t_ns, dict(self._state)),
+                             ("/twin/energy", t_ns, acct.record())]
+        if t_ns >= self._next_params_ns:
+            self._next_params_ns = t_ns + int(cfg.params_period_s * 1e9)
+            out.append(("/twin/params", t_ns, self.params()))
+        return out
+
+    def _irradiance(self, lux: float | None, t_cell_k: float) -> float | None:
+        """Irradiance for this interval from lux (calibrated K), or while clipped by policy."""
+        if lux is None:
+            self._irr_source = "none"
+            return self._g_est
+        k = self._lux.k_lux_per_w_m2
+        self._lux_clipped = self._lux.clipped(lux)
+        if not self._lux_clipped:
+            self._irr_source = "lux"
+            self._g_est = lux / k
+            return self._g_est
+        floor = lux / k  # a saturated reading is a lower bound
+        if self.config.clipped_irradiance == "pv" and self._pv_meas_prev is not None:
+            self._irr_source = "pv"
+            # the measured array power is the better witness: no lux floor here
+            self._g_est = self._invert_pv(self._pv_meas_prev, self._g_est or floor, t_cell_k)
+        else:
+            self._irr_source = "hold"
+            self._g_est = max(floor, self._g_est or floor)
+        return self._g_est
+
+    def _invert_pv(self, p_w: float, g_guess: float, t_cell_k: float) -> float:
+        """Irradiance at which the array model gives ``p_w`` (P is near-linear in G)."""
+        if p_w <= 0.0:
+            return 0.0
+        eff = self.config.pv_system_efficiency
+        g = max(g_guess, 1.0)
+        for _ in range(3):
+            p = mpp(self._array, g, t_cell_k)[0] * eff
+            if p <= 0.0:
+                break
+            g *= p_w / p
+        return g
+
+    def _initial_soc(self, bus_v: float | None) -> float:
+        """SOC at the first step: configured, else OCV⁻¹ of the first bus voltage.
+
+        Without a fitted ECM, a first voltage outside the generic pack's OCV range means
+        the configured nominal voltage is wrong: the pack is re-scaled to the cell count
+        that puts that voltage near 80 % SOC (3.95 V/cell), and ``pack_cells_assumed`` says
+        so in /twin/params.
+        """
+        if self.config.initial_soc is not None:
+            return self.config.initial_soc
+        if bus_v is None:
+            return 0.9
+        e = self._ecm
+        if self.model.ecm is None and not (0.97 * e.ocv_v[0] <= bus_v <= 1.03 * e.ocv_v[-1]):
+            cells = max(1, round(bus_v / 3.95))
+            self._ecm = e = EcmParams.for_pack(self.config.battery_kwh, cells * CELL_NOMINAL_V)
+            self._pack_cells_assumed = cells
+            log.info("first bus voltage %.1f V is outside the configured pack's OCV range; "
+                     "assuming %d cells in series", bus_v, cells)
+        soc = float(_interp_inverse(bus_v, e.ocv_soc, e.ocv_v))
+        return min(1.0, max(0.0, soc))
+
+    # -- outputs ----------------------------------------------------------------------------
+    def energy(self) -> dict:
+        """The six /twin/energy fields since the start."""
+        return self.energy_account.record()
+
+    def energy_after_warmup(self) -> dict | None:
+        """The same fields over the time after ``config.warmup_s`` (None before it)."""
+        return self.energy_account.after_warmup()
+
+    def state(self) -> dict:
+        """The last /twin/state fields (empty before the first step)."""
+        return dict(self._state)
+
+    def params(self) -> dict:
+        """Every adapted parameter with its update count, for /twin/params."""
+        cfg = self.config
+        f0 = self._road.value_n
+        warm = self.energy_account.after_warmup() or {}
+        return {
+            "model_id": self.model.model_id,
+            "road_load_n": f0,
+            "road_load_sigma_n": self._road.sigma_n,
+            "torque_loss_w_nm2": self._road.torque_loss_w_nm2,
+            "cornering_factor": self._road.cornering_factor,
+            "wind_from_deg": _wind_from_deg(*self._road.wind_components),
+            "road_load_updates": self._road.rls.updates,
+            "crr_equivalent": f0 / (cfg.mass_kg * G_M_S2),
+            "lux_per_w_m2": self._lux.k_lux_per_w_m2,
+            "lux_updates": self._lux.rls.updates,
+            "lux_clipped": self._lux_clipped,
+            "irradiance_source": self._irr_source,
+            "irradiance_w_m2": self._g_est,
+            "battery_r_ohm": self._res.r_ohm,
+            "battery_ocv_offset_v": self._res.offset_v,
+            "battery_r_updates": self._res.rls.updates,
+            "pack_cells_assumed": self._pack_cells_assumed,
+            "aux_power_w": self._aux.theta,
+            # share of intervals where the bus current sensor was at its limit: the
+            # measured consumption is then a lower bound, not the truth
+            "bus_current_clipped_fraction": self._bus_clipped_steps / max(1, self._steps),
+            "aux_updates": self._aux.updates,
+            "consumed_error_after_warmup_pct": warm.get("consumed_error_pct"),
+            "solar_error_after_warmup_pct": warm.get("solar_error_pct"),
+        }
+
+
+def _wind_from_deg(a: float, b: float) -> float | None:
+    """Learned wind direction (deg, the bearing it blows from), None while unknown."""
+    if math.hypot(a, b) < 0.2:
+        return None
+    return math.degrees(math.atan2(b, a)) % 360.0
+
+
+def _interp_inverse(y: float, xs: tuple[float, ...], ys: tuple[float, ...]) -> float:
+    """x such that interp(x, xs, ys) = y for ascending ys (clamped)."""
+    if y <= ys[0]:
+        return xs[0]
+    if y >= ys[-1]:
+        return xs[-1]
+    for k in range(1, len(ys)):
+        if y <= ys[k]:
+            f = (y - ys[k - 1]) / (ys[k] - ys[k - 1])
+            return xs[k - 1] + f * (xs[k] - xs[k - 1])
+    return xs[-1]
