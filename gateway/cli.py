@@ -15,7 +15,6 @@ import signal
 import sys
 import tempfile
 import threading
-import time
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
@@ -177,6 +176,41 @@ def _stop_on_signals() -> Iterator[threading.Event]:
             signal.signal(s, h)
 
 
+def _epoch(text: str) -> tuple[int, int]:
+    mono, sep, utc = text.partition(":")
+    if not sep or not mono.isdigit() or not utc.isdigit():
+        raise argparse.ArgumentTypeError(f"expected MONOTONIC_NS:UTC_NS, got {text!r}")
+    return int(mono), int(utc)
+
+
+def _mock_plant(args: argparse.Namespace, clock: Any) -> Any:
+    """The vehicle plant of ``--scenario`` (default: the paper's track run), seeded."""
+    import dataclasses
+
+    from firmware_mocks.plant import VehiclePlant
+    from firmware_mocks.scenario import load_scenario
+
+    scenario = load_scenario(getattr(args, "scenario", None) or "paper-track-40kmh")
+    if getattr(args, "seed", None) is not None:
+        scenario = dataclasses.replace(scenario, run=dataclasses.replace(
+            scenario.run, seed=args.seed))
+    return VehiclePlant(scenario, start_utc_ns=clock.to_utc_ns(0))
+
+
+def _write_truth(plant: Any, path: Path, at_s: float | None) -> None:
+    """The plant's totals (truth) at ``at_s`` (default: the scenario's duration),
+    atomically."""
+    import dataclasses
+
+    t_s = at_s if at_s is not None else plant.scenario.run.duration_s
+    totals = plant.totals(t_s)
+    data = dataclasses.asdict(totals) if dataclasses.is_dataclass(totals) else dict(totals)
+    data["t_s"] = t_s
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(data, indent=2) + "\n")
+    tmp.replace(path)
+
+
 def cmd_emulate(args: argparse.Namespace) -> int:
     """Run the plant and the emulators; write their paths; run until killed."""
     from firmware_mocks.stack import MockStack
@@ -184,22 +218,23 @@ def cmd_emulate(args: argparse.Namespace) -> int:
     from gateway.clock import Clock
 
     cfg = config.load(args.config)
-    clock = Clock(args.speedup)
+    clock = Clock(args.speedup, epoch=args.epoch)
     workdir = Path(args.dir) if args.dir else Path(tempfile.mkdtemp(prefix="sungate-emu-"))
-    stack = MockStack(clock, workdir, _stack_options(args, cfg))
+    plant = _mock_plant(args, clock)
+    stack = MockStack(clock, workdir, _stack_options(args, cfg), plant=plant)
     with _stop_on_signals() as stop:
         ports = stack.start()
         try:
             if args.ports:
                 stack.write_ports(Path(args.ports))
             print(json.dumps(ports), flush=True)
-            deadline = None if args.duration is None else time.monotonic() + clock.wall_seconds(
-                args.duration)
             while not stop.wait(0.1):
-                if deadline is not None and time.monotonic() >= deadline:
+                if args.duration is not None and clock.elapsed_s() >= args.duration:
                     break
         finally:
             stack.stop()
+            if args.truth:
+                _write_truth(plant, Path(args.truth), args.truth_at)
     return EXIT_OK
 
 
@@ -251,7 +286,8 @@ def _run_gateway(args: argparse.Namespace, *, mock: bool, status_every_s: float 
 
             workdir = Path(exits.enter_context(tempfile.TemporaryDirectory(
                 prefix="sungate-mock-")))
-            stack = MockStack(clock, workdir, _stack_options(args, cfg))
+            stack = MockStack(clock, workdir, _stack_options(args, cfg),
+                              plant=_mock_plant(args, clock))
             ports = stack.start()
             exits.callback(stack.stop)
             cfg = config.with_overrides(cfg, **{k: v for d, p in ports.items()
@@ -304,34 +340,11 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    """Emulated devices → real drivers → MCAP, with live status, then what was written."""
-    args.config = None
-    args.vehicle = None
-    args.port = None
-    if args.data is None:
-        args.data = "demo-data"
-    from cloud.receiver import ReceiverConfig, ReceiverThread
-    from cloud.storage import compare
+    """The paper's experiment on emulated hardware: plant + emulators in their own process,
+    the gateway on them, a cloud receiver on 127.0.0.1, the twin; the table at the end."""
+    from gateway.demo import plan_from_args, run_demo
 
-    root = Path(args.data)  # the car's log under DIR/car/, the cloud's copy under DIR/cloud/
-    receiver = ReceiverThread(ReceiverConfig(root / "cloud", heartbeat_s=5.0)).start()
-    args.data, args.cloud = str(root / "car"), f"127.0.0.1:{receiver.port}"
-    try:
-        code, gw = _run_gateway(args, mock=True, status_every_s=max(1.0, args.duration / 10))
-    finally:
-        receiver.stop()
-    uplink = compare(root / "car" / str(gw.vehicle_id), root / "cloud" / str(gw.vehicle_id))
-    from gateway.log_reader import segment_info
-
-    print(f"\nwrote {len(gw.segments)} segment(s) under {gw.session_dir}:")
-    for seg in gw.segments:
-        info = segment_info(seg)
-        print(f"  {seg}: {'sealed' if info.sealed else 'TORN'}, {info.bytes} bytes")
-        for topic, n in sorted(info.message_counts.items()):
-            print(f"    {topic:20s} {n:7d}")
-    print(f"\nuplink: {uplink['segments']} segment(s), {uplink['bytes']} bytes; cloud copy "
-          f"under {root / 'cloud'} identical: {str(uplink['identical']).lower()}")
-    print(f"\ninspect with: sungate log info {gw.session_dir}")
+    code, _ = run_demo(plan_from_args(args))
     return code
 
 
@@ -408,6 +421,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="car file (default: the built-in reference car)")
     p.add_argument("--mock", action="store_true",
                    help="start emulated devices on ptys and read them through the real drivers")
+    p.add_argument("--scenario", metavar="NAME|FILE", help="with --mock: the plant's scenario "
+                   "(default: paper-track-40kmh)")
     p.add_argument("--vehicle", metavar="ID", help="vehicle id (overrides vehicle.id)")
     p.add_argument("--port", action="append", metavar="DEVICE=PATH",
                    help="override a device's serial port, e.g. wtgahrs1=/dev/ttyUSB0")
@@ -421,14 +436,25 @@ def build_parser() -> argparse.ArgumentParser:
                    "shipping up to S seconds (default 30); exit 1 if not all was shipped")
     p.set_defaults(func=cmd_run)
 
-    p = sub.add_parser("demo", help="the full stack on emulated devices, with live status",
-                       description="Starts the emulated devices, the gateway on them and a "
-                       "cloud receiver on 127.0.0.1 and shows live status; at the end prints "
-                       "what was logged and whether the cloud copy (DIR/cloud/) is identical "
-                       "to the car's (DIR/car/).")
-    _add_gateway_options(p)
-    _add_mock_options(p)
-    p.set_defaults(func=cmd_demo, duration=20.0)
+    p = sub.add_parser("demo", help="the paper's track experiment on emulated hardware",
+                       description="Runs the vehicle plant and every device emulator (WTGAHRS1, "
+                       "NMEA GPS, USB-2000 DAQ, WaveSculptor22 over slcan) in their own "
+                       "process, the gateway on them through the real drivers, a cloud "
+                       "receiver on 127.0.0.1 and the twin; shows a live status line and ends "
+                       "with the paper-vs-sungate energy table. The car's log goes to "
+                       "DIR/car/, the cloud's copy to DIR/cloud/.")
+    p.add_argument("--scenario", default="paper-track-40kmh", metavar="NAME|FILE",
+                   help="built-in scenario name or a scenario TOML file (default: "
+                   "paper-track-40kmh, the paper's 30-minute run at 40 km/h)")
+    p.add_argument("--duration", type=_positive_float, metavar="S",
+                   help="simulated seconds (default: the scenario's run.duration_s)")
+    p.add_argument("--speedup", type=_positive_float, metavar="X",
+                   help="run the whole mock stack's clock X times faster than real time "
+                   "(default: so that the run takes about a minute)")
+    p.add_argument("--data", metavar="DIR", help="where the logs go (default: demo-data)")
+    p.add_argument("--summary", metavar="FILE", help="write the summary JSON here")
+    p.add_argument("--seed", type=int, help="random seed of the plant and the emulators")
+    p.set_defaults(func=cmd_demo)
 
     p = sub.add_parser("emulate", help="run only the emulated devices (for another gateway)",
                        description="Runs the vehicle trajectory and the device emulators on "
@@ -446,6 +472,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-wtgahrs1", action="store_true", help="no WTGAHRS1")
     p.add_argument("--no-can", action="store_true", help="no CAN motor controller")
     p.add_argument("--no-daq", action="store_true", help="no DAQ board")
+    p.add_argument("--scenario", metavar="NAME|FILE", help="the plant's scenario (default: "
+                   "paper-track-40kmh)")
+    p.add_argument("--truth", metavar="FILE.json", help="on exit, write the plant's energy "
+                   "totals (its truth) here")
+    p.add_argument("--truth-at", type=_positive_float, metavar="S", help="the simulated time "
+                   "the --truth totals are taken at (default: the scenario's duration)")
+    p.add_argument("--epoch", type=_epoch, help=argparse.SUPPRESS)  # MONO_NS:UTC_NS of t=0
     _add_mock_options(p)
     p.set_defaults(func=cmd_emulate)
 
@@ -478,6 +511,23 @@ def build_parser() -> argparse.ArgumentParser:
     from cloud.cli import configure_parser as configure_cloud
 
     configure_cloud(p)
+
+    p = sub.add_parser("twin", help="the digital twin off the car: simulate, replay, fit",
+                       description="The hybrid twin (twin_runtime, docs/TWIN.md) on a "
+                       "scenario (forward), on logged drives (shadow replay), or fitted from "
+                       "logged drives.")
+    from gateway.twin_cli import configure_parser as configure_twin
+
+    configure_twin(p)
+
+    p = sub.add_parser("report", help="an HTML page of plots and tables of a drive",
+                       description="Reads MCAP segments (or folders of them) and writes one "
+                       "self-contained HTML page: span, distance, energy measured vs twin, "
+                       "device health, plots of speed, power, light, energy, SOC and the "
+                       "track, and the topics with their rates.")
+    from gateway.report import configure_parser as configure_report
+
+    configure_report(p)
 
     p = sub.add_parser("bench", help="run the benchmarks and print their figures",
                        description="Runs bench/bench_NAME.py from the source checkout.")

@@ -46,6 +46,7 @@ class Clock:
         time_ns: Callable[[], int] = time.time_ns,
         sleep: Callable[[float], None] = time.sleep,
         step_threshold_s: float = 2.0,
+        epoch: tuple[int, int] | None = None,
     ) -> None:
         if not speedup > 0:
             raise ValueError(f"speedup must be > 0, got {speedup!r}")
@@ -55,13 +56,25 @@ class Clock:
         self._sleep = sleep
         self._mono0 = monotonic_ns()
         self._utc0 = time_ns()
-        self._step_threshold_ns = int(step_threshold_s * NS_PER_S)
+        if epoch is not None:  # a shared origin: processes agree on time 0 and on UTC
+            self._mono0, self._utc0 = epoch
+        # In host seconds: a fix's latency and jitter do not shrink when the clock runs
+        # sped up, so on the clock's axis the threshold grows with the speedup.
+        self._step_threshold_ns = int(step_threshold_s * NS_PER_S * max(1.0, self.speedup))
         self._lock = threading.Lock()
         self._steps: list[ClockStep] = []
 
     def monotonic_ns(self) -> int:
-        """Scaled nanoseconds since this clock started (never goes backward)."""
-        return int((self._mono() - self._mono0) * self.speedup)
+        """Scaled nanoseconds since this clock started (never goes backward; held at 0
+        until a shared ``epoch`` lies in the past)."""
+        return max(0, int((self._mono() - self._mono0) * self.speedup))
+
+    @property
+    def epoch(self) -> tuple[int, int]:
+        """(host monotonic ns, UTC ns) of clock time 0: hand it to another process's
+        ``Clock(epoch=...)`` so both stamp the same instant alike."""
+        with self._lock:
+            return self._mono0, self._utc0
 
     def now_ns(self) -> int:
         """UTC nanoseconds on the gateway's time axis."""

@@ -178,6 +178,26 @@ class TableMap:
 
 
 @dataclass(frozen=True, slots=True)
+class ParamMap:
+    """A flat table of named values (the twin's car parameters): kept as written and
+    validated by their owner, which knows the names."""
+
+    items: tuple[tuple[str, Any], ...] = ()
+
+    def as_dict(self) -> dict[str, Any]:
+        """``{name: value}``."""
+        return dict(self.items)
+
+    @classmethod
+    def parse(cls, value: Any, key: str, source: str) -> ParamMap:
+        """From the TOML table ``[key]`` of scalar values."""
+        if not isinstance(value, dict) or any(isinstance(v, (dict, list)) for v in
+                                              value.values()):
+            raise ConfigError(f"{source}: [{key}] must hold plain values, e.g. mass_kg = 600")
+        return cls(tuple(value.items()))
+
+
+@dataclass(frozen=True, slots=True)
 class DaqConfig:
     """The analog DAQ board: backend (``stream``, ``uldaq``, ``emulated``), port or device,
     scan rate, and the channel map with each channel's sensor and calibration trim.
@@ -259,6 +279,17 @@ class MockConfig:
 
 
 @dataclass(frozen=True, slots=True)
+class TwinSection:
+    """The digital twin on the gateway (twin_runtime): on by default. ``model`` is a file
+    from ``sungate twin fit`` (empty: the built-in model); ``[twin.car]`` holds the car as
+    its team knows it (mass_kg, cd, ...; see docs/TWIN.md), never the plant's truth."""
+
+    enabled: bool = True
+    model: str = ""
+    car: ParamMap = field(default_factory=ParamMap)
+
+
+@dataclass(frozen=True, slots=True)
 class CarConfig:
     """A whole car: identity, devices, logging."""
 
@@ -268,6 +299,7 @@ class CarConfig:
     health: HealthConfig = field(default_factory=HealthConfig)
     mock: MockConfig = field(default_factory=MockConfig)
     uplink: UplinkConfig = field(default_factory=UplinkConfig)
+    twin: TwinSection = field(default_factory=TwinSection)
     source: str = "<built-in reference car>"
     text: str = ""
 
@@ -301,8 +333,8 @@ def _build(cls: type, data: Any, where: str, source: str) -> Any:
     for name, value in data.items():
         typ = hints[name]
         key = f"{where}.{name}" if where else name
-        if typ is TableMap:  # named tables of varying shape, checked by their owner
-            kwargs[name] = TableMap.parse(value, key, source)
+        if typ in (TableMap, ParamMap):  # shapes known only to their owner
+            kwargs[name] = typ.parse(value, key, source)
             continue
         if dataclasses.is_dataclass(typ):
             kwargs[name] = _build(typ, value, key, source)

@@ -109,6 +109,7 @@ class Gateway:
     _health_thread: threading.Thread | None = None
     _log_handler: logging.Handler | None = None
     uplink: Any = None  # gateway.uplink.client.UplinkClient when [uplink] host is set
+    twin: Any = None  # gateway.twin_sink.TwinSink when [twin] is enabled
     uplink_shipped: bool | None = None  # after stop: everything confirmed by the cloud?
 
     def __post_init__(self) -> None:
@@ -124,6 +125,12 @@ class Gateway:
         if self.config.text:
             attachments.append(("car.toml", "application/toml", self.config.text.encode()))
         attachments += _dbc_attachments(self.config)
+        twin_model = None
+        if self.config.twin.enabled and self.twin is None:
+            from gateway.twin_sink import MODEL_ATTACHMENT, MODEL_MEDIA_TYPE, model_bytes
+
+            twin_model = self._load_twin_model()
+            attachments.append((MODEL_ATTACHMENT, MODEL_MEDIA_TYPE, model_bytes(twin_model)))
         self.logger = McapSink(
             self.data_dir, self.vehicle_id, self.session_id, clock=self.clock,
             flush_interval_s=lc.flush_interval_s,
@@ -135,6 +142,10 @@ class Gateway:
             metadata={"config_hash": self.config.config_hash, "config_source":
                       self.config.source})
         self.bus.add_sink(self.logger)
+        if twin_model is not None:
+            self.twin = self._build_twin(twin_model)
+        if self.twin is not None:
+            self.bus.add_sink(self.twin, topics=self.twin.topics)
         if self.config.uplink.host and self.uplink is None:
             self.uplink = self._build_uplink()
         if not self.drivers:
@@ -216,12 +227,36 @@ class Gateway:
             "logger": self.logger.status() if self.logger else {},
             "recovered": [r.to_json_obj() for r in self.recovered if r.repaired],
             "uplink": self.uplink.status() if self.uplink else {"configured": False},
+            "twin": self.twin.status() if self.twin else {"enabled": False},
         }
 
     def publish_health(self) -> None:
         """Publish one ``/gateway/health`` record now."""
         t = self.clock.now_ns()
         self.bus.publish(Record("/gateway/health", t, self.health(), t))
+
+    def _load_twin_model(self) -> Any:
+        from gateway.twin_sink import load_twin_model
+
+        return load_twin_model(self.config.twin.model, self.config.source)
+
+    def _build_twin(self, model: Any) -> Any:
+        """The twin sink of ``[twin]``: the car as its team knows it, and the model."""
+        from twin_runtime.twin import Twin
+
+        from gateway.twin_sink import TwinSink, twin_config
+
+        return TwinSink(Twin(twin_config(self.config), model), self.bus.publish,
+                        self.clock.now_ns)
+
+    def swap_twin_model(self, data: bytes) -> dict[str, Any]:
+        """Hot-swap the twin's model from its file bytes (a cloud command); ValueError
+        when the bytes are not a model this twin can use."""
+        if self.twin is None:
+            raise ValueError("this gateway runs no twin ([twin] enabled = false)")
+        from twin_runtime.model import TwinModel
+
+        return self.twin.swap_model(TwinModel.from_bytes(data))
 
     def _build_uplink(self) -> Any:
         """The uplink client of ``[uplink]``, fed by the logger's durable lengths."""

@@ -213,6 +213,12 @@ _ENTRIES: tuple[Topic, ...] = (
            {"measured_consumed_kwh": (NUM, "kWh"), "twin_consumed_kwh": (NUM, "kWh"),
             "measured_solar_kwh": (NUM, "kWh"), "twin_solar_kwh": (NUM, "kWh"),
             "consumed_error_pct": (NULLABLE_NUM, "%"), "solar_error_pct": (NULLABLE_NUM, "%")}),
+    _topic("/twin/params", "The twin's adapted parameters (road load, lux factor, battery "
+           "resistance, ...) and whether each is trusted now.", {}),
+    _topic("/twin/model", "The twin model in use: id, version, sha256 (at start and after "
+           "every hot swap).",
+           {"model_id": (STR, ""), "sha256": (STR, ""), "bytes": (INT, "bytes"),
+            "reason": (STR, "")}),
     FOXGLOVE_LOG,
     Topic(name="/raw/", schema_name="sungate.raw.bytes",
           description="Raw device bytes as read (base64), for re-decoding with a better codec.",

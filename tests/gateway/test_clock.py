@@ -47,3 +47,16 @@ def test_sync_point_pairs_monotonic_and_utc():
     ft.mono_ns += 42
     sp = c.sync_point()
     assert sp.monotonic_ns == 42 and sp.utc_ns == ft.utc0_ns + 42 and sp.host_utc_ns == ft.time_ns()
+
+
+def test_a_shared_epoch_holds_time_zero_until_it_comes_and_agrees_across_clocks():
+    ft = FakeTime(1_700_000_000_000_000_000, 5_000_000_000)
+    start = (ft.mono_ns + 2_000_000_000, 1_700_000_000_000_000_000 + 2_000_000_000)
+    emulator = ft.clock(speedup=30, epoch=start)
+    gateway = ft.clock(speedup=30, epoch=emulator.epoch)
+    assert emulator.elapsed_s() == 0.0 and gateway.now_ns() == start[1]  # held before t=0
+    ft.advance(1.0)
+    assert emulator.monotonic_ns() == 0
+    ft.advance(1.5)  # 0.5 s of wall time past the epoch: 15 s of simulated time
+    assert emulator.elapsed_s() == pytest.approx(15.0)
+    assert gateway.now_ns() == emulator.now_ns() == start[1] + 15 * 10**9

@@ -1,0 +1,144 @@
+"""The twin on the gateway: a Bus sink that steps ``twin_runtime.Twin`` on live records
+and publishes what it returns (``/twin/state``, ``/twin/energy``, ...) back onto the Bus,
+so the twin is logged and shipped like any instrument. A new model (pushed from the
+cloud) is swapped in on the sink's own thread, between two records: nothing is dropped.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import threading
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from gateway.config import CarConfig
+from gateway.errors import ConfigError
+from gateway.record import Record
+
+log = logging.getLogger(__name__)
+
+MODEL_ATTACHMENT = "twin-model.json"
+MODEL_MEDIA_TYPE = "application/json"
+
+
+def twin_config(cfg: CarConfig) -> Any:
+    """The car file's ``[twin.car]`` as a ``twin_runtime`` TwinConfig (errors name the file)."""
+    from twin_runtime.twin import TwinConfig
+
+    try:
+        return TwinConfig.from_mapping(cfg.twin.car.as_dict())
+    except (ValueError, TypeError) as exc:
+        raise ConfigError(f"{cfg.source}: [twin.car]: {exc}") from exc
+
+
+def load_twin_model(path: str | Path | None, source: str = "") -> Any:
+    """The model file at ``path`` (a ConfigError naming it when unreadable), or the
+    built-in default model when ``path`` is empty."""
+    from twin_runtime import model as twin_model
+
+    if not path:
+        return twin_model.default_model()
+    try:
+        return twin_model.load_model(Path(path))
+    except (OSError, ValueError) as exc:
+        where = f"{source}: " if source else ""
+        raise ConfigError(f"{where}twin model {path}: {exc}") from exc
+
+
+def model_bytes(model: Any) -> bytes:
+    """The model's file form (what is attached to the log and pushed from the cloud)."""
+    return bytes(model.to_bytes())
+
+
+class TwinSink:
+    """Feeds every record the twin wants to it; publishes the twin's own records."""
+
+    name = "twin"
+
+    def __init__(self, twin: Any, publish: Callable[[Record], None],
+                 now_ns: Callable[[], int]) -> None:
+        self.twin = twin
+        self.publish = publish
+        self.now_ns = now_ns
+        self._pending: Any = None
+        self._lock = threading.Lock()
+        self.records_in = 0
+        self.records_out = 0
+        self.swaps = 0
+        self.last_energy: dict[str, Any] = {}
+        self.last_state: dict[str, Any] = {}
+
+    @property
+    def topics(self) -> frozenset[str] | None:
+        """The topics the twin reads (None: all), to subscribe with."""
+        topics = getattr(self.twin, "input_topics", None)
+        return frozenset(topics) if topics else None
+
+    def start(self) -> None:
+        """Say which model the twin starts with (the log's attachment holds it)."""
+        self._announce(getattr(self.twin, "model", None), "loaded")
+
+    def handle(self, record: Record) -> None:
+        """Step the twin on one record; publish what it produced."""
+        self._apply_pending()
+        if record.t_ns is None or record.topic.startswith("/twin/"):
+            return
+        self.records_in += 1
+        out = self.twin.on_record(record.topic, record.t_ns, record.data)
+        if out:
+            now = self.now_ns()
+            for topic, t_ns, data in out:
+                self.publish(Record(topic, t_ns, data, now))
+                if topic == "/twin/energy":
+                    self.last_energy = dict(data)
+                elif topic == "/twin/state":
+                    self.last_state = dict(data)
+            self.records_out += len(out)
+
+    def tick(self) -> None:
+        """A model swap waits for no record."""
+        self._apply_pending()
+
+    def stop(self) -> None:
+        """Apply a swap still pending, so its answer stays true."""
+        self._apply_pending()
+
+    def swap_model(self, model: Any) -> dict[str, Any]:
+        """Queue ``model`` for a hot swap on the sink's thread; returns what it will be."""
+        data = model_bytes(model)
+        with self._lock:
+            self._pending = model
+        return {"model_id": getattr(model, "model_id", None),
+                "sha256": hashlib.sha256(data).hexdigest(), "bytes": len(data)}
+
+    def _apply_pending(self) -> None:
+        with self._lock:
+            model, self._pending = self._pending, None
+        if model is None:
+            return
+        self.twin.swap_model(model)
+        self.swaps += 1
+        self._announce(model, "swapped")
+        log.info("twin: model %s swapped in", getattr(model, "model_id", "?"))
+
+    def _announce(self, model: Any, reason: str) -> None:
+        if model is None:
+            return
+        data = model_bytes(model)
+        t = self.now_ns()
+        self.publish(Record("/twin/model", t, {
+            "model_id": str(getattr(model, "model_id", "")),
+            "format_version": getattr(model, "format_version", None),
+            "sha256": hashlib.sha256(data).hexdigest(), "bytes": len(data),
+            "reason": reason}, t))
+
+    def energy(self) -> dict[str, Any]:
+        """The twin's running energy account (the six /twin/energy fields)."""
+        return dict(self.twin.energy())
+
+    def status(self) -> dict[str, Any]:
+        """For ``/gateway/health``."""
+        return {"records_in": self.records_in, "records_out": self.records_out,
+                "swaps": self.swaps}

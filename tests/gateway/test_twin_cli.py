@@ -1,0 +1,155 @@
+"""``sungate twin replay|simulate|fit`` and the twin sink on the gateway's Bus."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import threading
+from pathlib import Path
+
+import pytest
+
+from firmware_mocks.plant import VehiclePlant
+from firmware_mocks.plant_records import plant_records
+from firmware_mocks.scenario import load_scenario
+from gateway.clock import Clock
+from gateway.mcap_log import McapSink
+from gateway.record import Record
+from gateway.twin_cli import configure_parser, read_records, replay
+from gateway.twin_sink import TwinSink, load_twin_model
+from tests.fake_time import FakeTime
+from twin_runtime.model import TwinModel, save_model
+from twin_runtime.twin import Twin
+
+DRIVE_S = 600.0
+
+
+def run(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str, str]:
+    parser = argparse.ArgumentParser(prog="sungate twin")
+    configure_parser(parser)
+    args = parser.parse_args(argv)
+    status = args.func(args)
+    out, err = capsys.readouterr()
+    return status, out, err
+
+
+@pytest.fixture(scope="module")
+def drive(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Ten minutes of the paper run, as the gateway would have logged its records."""
+    data = tmp_path_factory.mktemp("data")
+    plant = VehiclePlant(load_scenario("paper-track-40kmh"))
+    ft = FakeTime(utc0_ns=plant.start_utc_ns)
+    clock = Clock(monotonic_ns=ft.monotonic_ns, time_ns=ft.time_ns)
+    sink = McapSink(data, "car1", "20261213T201500Z-ab12", clock=clock, fsync=False)
+    sink.start()
+    for topic, t_ns, d in plant_records(plant, DRIVE_S, seed=5):
+        while clock.now_ns() < t_ns:
+            ft.advance(1.0)
+            sink.tick()
+        sink.handle(Record(topic, t_ns, d))
+    sink.stop()
+    return data / "car1"
+
+
+def test_replay_prints_measured_vs_twin_and_writes_json(
+        capsys: pytest.CaptureFixture[str], drive: Path, tmp_path: Path) -> None:
+    out = tmp_path / "replay.json"
+    status, text, err = run(capsys, "replay", str(drive), "--json", str(out))
+    assert status == 0, err
+    res = json.loads(out.read_text())
+    e = res["energy"]
+    # Ten minutes at ~2.1 kW: about 0.35 kWh drawn; the twin within a few percent.
+    assert 0.25 < e["measured_consumed_kwh"] < 0.45
+    assert abs(e["consumed_error_pct"]) < 3.0 and abs(e["solar_error_pct"]) < 3.0
+    assert res["after"]["from_s"] == 300 and abs(res["after"]["consumed_error_pct"]) < 3.0
+    assert res["records_in"] > 10_000 and res["records_out"] > 2 * DRIVE_S * 0.9
+    assert "twin" in text and "after 300 s" in text
+
+
+def test_replay_equals_the_twin_fed_directly(drive: Path) -> None:
+    files = sorted(drive.rglob("seg-*.mcap"))
+    a = replay(Twin(), read_records(files, Twin().input_topics))["energy"]
+    direct = Twin()
+    for rec in read_records(files):
+        direct.on_record(*rec)
+    b = direct.energy()
+    assert a["twin_consumed_kwh"] == pytest.approx(b["twin_consumed_kwh"], rel=1e-12)
+    assert a["measured_solar_kwh"] == pytest.approx(b["measured_solar_kwh"], rel=1e-12)
+
+
+def test_fit_writes_a_model_that_replay_and_the_gateway_load(
+        capsys: pytest.CaptureFixture[str], drive: Path, tmp_path: Path) -> None:
+    model = tmp_path / "model.json"
+    status, text, err = run(capsys, "fit", str(drive), "-o", str(model), "--kt", "1.2",
+                            "--json", str(tmp_path / "fit.json"))
+    assert status == 0, err
+    metrics = json.loads((tmp_path / "fit.json").read_text())
+    assert metrics["motor_map"] == "fitted" and "persistence_rmse_mv" in metrics
+    loaded = load_twin_model(model)
+    assert loaded.model_id.startswith("fit-")
+    status, _, err = run(capsys, "replay", str(drive), "--model", str(model), "--json",
+                         str(tmp_path / "r.json"))
+    assert status == 0, err
+    assert json.loads((tmp_path / "r.json").read_text())["model_id"] == loaded.model_id
+
+
+def test_simulate_forward_on_the_paper_scenario(capsys: pytest.CaptureFixture[str],
+                                                tmp_path: Path) -> None:
+    out = tmp_path / "sim.json"
+    status, text, err = run(capsys, "simulate", "--duration", "600", "--json", str(out))
+    assert status == 0, err
+    res = json.loads(out.read_text())
+    assert res["twin"]["consumed_kwh"] > 0.2 and res["twin"]["solar_kwh"] > 0.05
+    assert res["plant"]["consumed_kwh"] == pytest.approx(res["twin"]["consumed_kwh"], rel=0.3)
+    assert "paper measured" in text and "twin forward" in text
+
+
+def test_bad_input_is_exit_2(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    status, _, err = run(capsys, "replay", str(tmp_path / "missing"))
+    assert status == 2 and "missing" in err
+    bad = tmp_path / "bad.json"
+    bad.write_text("{not json")
+    status, _, err = run(capsys, "replay", str(tmp_path), "--model", str(bad))
+    assert status == 2
+    status, _, err = run(capsys, "simulate", "--scenario", "nowhere")
+    assert status == 2 and "nowhere" in err
+    status, _, err = run(capsys, "fit", str(tmp_path / "missing"), "-o", str(tmp_path / "m"))
+    assert status == 2
+
+
+def test_twin_sink_publishes_and_hot_swaps_without_losing_its_account() -> None:
+    published: list[Record] = []
+    lock = threading.Lock()
+
+    def publish(r: Record) -> None:
+        with lock:
+            published.append(r)
+
+    sink = TwinSink(Twin(), publish, lambda: 0)
+    sink.start()
+    assert [r.topic for r in published] == ["/twin/model"]
+    plant = VehiclePlant(load_scenario("paper-track-40kmh"))
+    records = list(plant_records(plant, 240.0, seed=2))
+    half = len(records) // 2
+    for topic, t_ns, d in records[:half]:
+        sink.handle(Record(topic, t_ns, d))
+    before = sink.energy()
+    new = TwinModel.from_bytes(load_twin_model(None).to_bytes()).with_id("pushed-1")
+    answer = sink.swap_model(new)
+    assert answer["model_id"] == "pushed-1" and len(answer["sha256"]) == 64
+    for topic, t_ns, d in records[half:]:
+        sink.handle(Record(topic, t_ns, d))
+    after = sink.energy()
+    assert after["measured_consumed_kwh"] > before["measured_consumed_kwh"] > 0
+    swaps = [r for r in published if r.topic == "/twin/model" and r.data["reason"] == "swapped"]
+    assert len(swaps) == 1 and swaps[0].data["model_id"] == "pushed-1"
+    assert sink.twin.model.model_id == "pushed-1"
+    topics = {r.topic for r in published}
+    assert {"/twin/state", "/twin/energy"} <= topics
+    assert sink.status()["swaps"] == 1
+
+
+def test_a_model_file_round_trips_through_save(tmp_path: Path) -> None:
+    m = load_twin_model(None)
+    save_model(m, tmp_path / "m.json")
+    assert load_twin_model(tmp_path / "m.json").to_bytes() == m.to_bytes()

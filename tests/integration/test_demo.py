@@ -1,0 +1,77 @@
+"""`sungate demo` end to end: plant + emulators in their own process, the gateway, the
+cloud receiver and the twin; the summary is checked against the MCAP files themselves."""
+
+from __future__ import annotations
+
+import json
+from itertools import pairwise
+from pathlib import Path
+
+import pytest
+
+from gateway.log_reader import iter_messages
+from tests.integration.conftest import Procs
+
+pytestmark = pytest.mark.integration
+
+CONTRACT_TOPICS = (
+    "/imu/accel", "/imu/gyro", "/imu/attitude", "/imu/quaternion", "/imu/mag",
+    "/imu/temperature", "/baro", "/gps/fix", "/gps/velocity", "/gps/status", "/gps/time",
+    "/daq/volts", "/power/bus", "/power/pv", "/env/light", "/env/temperature", "/env/wind",
+    "/tire/pressure", "/can/raw", "/motor/state", "/twin/state", "/twin/energy",
+    "/gateway/health")
+
+
+def _integrate(path_list: list[Path], topic: str) -> float:
+    """kWh of a power topic's ``power_w`` by the trapezoid rule over measurement time."""
+    samples = sorted((m.publish_time_ns, m.data["power_w"]) for p in path_list
+                     for m in iter_messages(p, select=lambda t, _a, _b: t == topic))
+    joules = sum((t1 - t0) / 1e9 * (p0 + p1) / 2
+                 for (t0, p0), (t1, p1) in pairwise(samples))
+    return joules / 3.6e6
+
+
+def test_short_demo_summary_matches_the_logs(procs: Procs, tmp_path: Path) -> None:
+    summary_path = tmp_path / "summary.json"
+    res = procs.run("demo", "--duration", "240", "--speedup", "30", "--data",
+                    str(tmp_path / "d"), "--summary", str(summary_path), timeout=150)
+    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
+    assert "paper measured" in res.stdout and "sungate twin" in res.stdout
+    s = json.loads(summary_path.read_text())
+    assert set(s) >= {"scenario", "sim_duration_s", "wall_s", "records", "energy", "uplink",
+                      "health"}
+    assert s["scenario"] == "paper-track-40kmh" and s["sim_duration_s"] == 240
+    missing = [t for t in CONTRACT_TOPICS if not s["records"].get(t)]
+    assert not missing, missing
+    assert any(t.startswith("/motor/") and t != "/motor/state" for t in s["records"])
+    assert s["uplink"]["identical"] is True and s["uplink"]["segments"] >= 1
+    for device, h in s["health"].items():
+        assert set(h) == {"frames", "errors", "reconnects", "drops"}, device
+        assert h["frames"] > 0 and h["errors"] == 0 and h["drops"] == 0, (device, h)
+    assert set(s["health"]) == {"wtgahrs1", "nmea", "can", "daq"}
+
+    segments = sorted((tmp_path / "d" / "car").rglob("seg-*.mcap"))
+    assert segments
+    e = s["energy"]
+    consumed = _integrate(segments, "/power/bus")
+    solar = _integrate(segments, "/power/pv")
+    # Four minutes at 40 km/h: about 0.14 kWh drawn, 0.04 kWh from the array.
+    assert 0.05 < consumed < 0.3 and 0.01 < solar < 0.1
+    assert e["measured_consumed_kwh"] == pytest.approx(consumed, rel=0.01)
+    assert e["measured_solar_kwh"] == pytest.approx(solar, rel=0.01)
+    assert e["twin_consumed_kwh"] == pytest.approx(consumed, rel=0.10)
+    assert e["twin_solar_kwh"] == pytest.approx(solar, rel=0.10)
+    # The last /twin/energy logged agrees with the summary's.
+    last = [m.data for p in segments
+            for m in iter_messages(p, select=lambda t, _a, _b: t == "/twin/energy")][-1]
+    assert last["twin_consumed_kwh"] == pytest.approx(e["twin_consumed_kwh"], rel=0.02)
+    # The plant's truth over the same window.
+    assert s["plant"]["consumed_kwh"] == pytest.approx(consumed, rel=0.03)
+    assert s["plant"]["solar_kwh"] == pytest.approx(solar, rel=0.03)
+
+
+def test_demo_refuses_an_unknown_scenario(procs: Procs, tmp_path: Path) -> None:
+    res = procs.run("demo", "--scenario", "no-such-scenario", "--data", str(tmp_path),
+                    timeout=60)
+    assert res.returncode == 2
+    assert "no-such-scenario" in res.stderr and res.stderr.count("\n") <= 2
