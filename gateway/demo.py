@@ -258,6 +258,7 @@ def build_summary(plan: DemoPlan, gw: Any, uplink: Mapping[str, Any],
         for topic, n in segment_info(seg).message_counts.items():
             records[topic] = records.get(topic, 0) + n
     energy = gw.twin.energy() if gw.twin is not None else {}
+    params = gw.twin.twin.params() if gw.twin is not None else {}
     health = {}
     for name, dev in gw.health()["devices"].items():
         health[name] = {k: int(dev.get(k) or 0) for k in HEALTH_FIELDS}
@@ -270,6 +271,10 @@ def build_summary(plan: DemoPlan, gw: Any, uplink: Mapping[str, Any],
         "uplink": {"segments": int(uplink["segments"]), "bytes": int(uplink["bytes"]),
                    "identical": bool(uplink["identical"])},
         "health": health,
+        # Time the bus / array sensors' records did not cover (DAQ restarts, an unplugged
+        # board): left out of measured and twin alike, but not of the plant's truth.
+        "coverage": {"bus_unmeasured_s": params.get("bus_unmeasured_s"),
+                     "pv_unmeasured_s": params.get("pv_unmeasured_s")},
         "plant": {"consumed_kwh": truth.get("consumed_kwh"),
                   "solar_kwh": truth.get("solar_kwh"), "at_s": truth.get("t_s")},
         "paper": {"measured_consumed_kwh": PAPER["measured"][0],
@@ -311,6 +316,11 @@ def print_table(summary: Mapping[str, Any], out: Any) -> None:
               f"{_err(s, s_ref):>10s}", file=out)
     print("errors: simulated vs measured, plant vs the paper's measurement, measured vs plant, "
           "twin vs measured", file=out)
+    gaps = [(name, summary.get("coverage", {}).get(key) or 0.0)
+             for name, key in (("bus", "bus_unmeasured_s"), ("array", "pv_unmeasured_s"))]
+    if any(s > 0 for _, s in gaps):
+        print("not measured: " + ", ".join(f"{n} {s:.0f} s" for n, s in gaps) + " (left out "
+              "of measured and twin alike, not of the plant)", file=out)
     up = summary["uplink"]
     print(f"uplink: {up['segments']} segment(s), {up['bytes']} bytes, identical: "
           f"{str(up['identical']).lower()}", file=out)

@@ -242,12 +242,13 @@ class Gateway:
 
     def _build_twin(self, model: Any) -> Any:
         """The twin sink of ``[twin]``: the car as its team knows it, and the model."""
+        from gateway.twin_sink import TwinSink, twin_config
         from twin_runtime.twin import Twin
 
-        from gateway.twin_sink import TwinSink, twin_config
-
+        # Records arrive up to a few tenths of a wall second out of measurement order;
+        # on a sped-up mock clock that is seconds of record time.
         return TwinSink(Twin(twin_config(self.config), model), self.bus.publish,
-                        self.clock.now_ns)
+                        self.clock.now_ns, reorder_s=max(2.0, 0.2 * self.clock.speedup))
 
     def swap_twin_model(self, data: bytes) -> dict[str, Any]:
         """Hot-swap the twin's model from its file bytes (a cloud command); ValueError

@@ -93,10 +93,10 @@ def _twin(args: argparse.Namespace) -> Any:
     return Twin(twin_config(cfg), model), model, cfg
 
 
-def read_records(files: Sequence[Path], topics: Iterable[str] | None = None
-                 ) -> Iterator[tuple[str, int, dict[str, Any]]]:
-    """``(topic, t_ns, data)`` of the logged drives in measurement-time order within each
-    segment, segments in name order; only ``topics`` are decoded (None: all)."""
+def read_segments(files: Sequence[Path], topics: Iterable[str] | None = None
+                  ) -> Iterator[list[tuple[str, int, dict[str, Any]]]]:
+    """Per segment (name order), its ``(topic, t_ns, data)`` in measurement-time order;
+    only ``topics`` are decoded (None: all)."""
     from gateway.log_reader import iter_messages
 
     wanted = frozenset(topics) if topics is not None else None
@@ -108,8 +108,15 @@ def read_records(files: Sequence[Path], topics: Iterable[str] | None = None
         msgs = [(m.publish_time_ns, i, m.topic, m.data)
                 for i, m in enumerate(iter_messages(path, select=select))]
         msgs.sort()
-        for t_ns, _, topic, data in msgs:
-            yield topic, t_ns, data
+        yield [(topic, t_ns, data) for t_ns, _, topic, data in msgs]
+
+
+def read_records(files: Sequence[Path], topics: Iterable[str] | None = None
+                 ) -> Iterator[tuple[str, int, dict[str, Any]]]:
+    """``(topic, t_ns, data)`` of the logged drives in measurement-time order within each
+    segment, segments in name order; only ``topics`` are decoded (None: all)."""
+    for segment in read_segments(files, topics):
+        yield from segment
 
 
 def _files(paths: Sequence[Path]) -> list[Path]:
@@ -125,25 +132,37 @@ def replay(twin: Any, records: Iterable[tuple[str, int, dict[str, Any]]],
            after_s: float = AFTER_S) -> dict[str, Any]:
     """Step ``twin`` on ``records``; its final energy account, the account from
     ``after_s`` past the first record, and counts."""
+    return replay_segments(twin, [list(records)], after_s)
+
+
+def replay_segments(twin: Any, segments: Iterable[list[tuple[str, int, dict[str, Any]]]],
+                    after_s: float = AFTER_S) -> dict[str, Any]:
+    """As :func:`replay`, over records read a segment at a time; the twin's own CPU time
+    (``twin_cpu_s``) is kept apart from reading and decoding the log (``read_cpu_s``)."""
     n_in = n_out = 0
     t_first: int | None = None
     mark: dict[str, Any] | None = None
     last: dict[str, Any] = {}
-    t0 = time.process_time()
-    for topic, t_ns, data in records:
-        if t_first is None:
-            t_first = t_ns
-        n_in += 1
-        for out_topic, out_t, out_data in twin.on_record(topic, t_ns, data):
-            n_out += 1
-            if out_topic == "/twin/energy":
-                last = dict(out_data)
-                if mark is None and out_t - t_first >= after_s * 1e9:
-                    mark = dict(out_data)
-    cpu_s = time.process_time() - t0
+    twin_cpu = 0.0
+    read_t0 = time.process_time()
+    for records in segments:
+        t0 = time.process_time()
+        for topic, t_ns, data in records:
+            if t_first is None:
+                t_first = t_ns
+            n_in += 1
+            for out_topic, out_t, out_data in twin.on_record(topic, t_ns, data):
+                n_out += 1
+                if out_topic == "/twin/energy":
+                    last = dict(out_data)
+                    if mark is None and out_t - t_first >= after_s * 1e9:
+                        mark = dict(out_data)
+        twin_cpu += time.process_time() - t0
+    read_cpu = time.process_time() - read_t0 - twin_cpu
     final = dict(twin.energy()) or last
     return {"energy": final, "after": _since(final, mark, after_s), "records_in": n_in,
-            "records_out": n_out, "twin_cpu_s": round(cpu_s, 4)}
+            "records_out": n_out, "twin_cpu_s": round(twin_cpu, 4),
+            "read_cpu_s": round(read_cpu, 4)}
 
 
 def _since(final: dict[str, Any], mark: dict[str, Any] | None, after_s: float
@@ -189,7 +208,7 @@ def run_replay(args: argparse.Namespace) -> int:
     topics = getattr(twin, "input_topics", None) or DEFAULT_INPUT_TOPICS
     t0 = time.monotonic()
     try:
-        result = replay(twin, read_records(files, topics))
+        result = replay_segments(twin, read_segments(files, topics))
     except LogError as exc:
         return _fail("replay", str(exc))
     result["wall_s"] = round(time.monotonic() - t0, 3)
@@ -207,7 +226,8 @@ def run_replay(args: argparse.Namespace) -> int:
         print(_row(f"twin after {AFTER_S:.0f} s", a["twin_consumed_kwh"], a["twin_solar_kwh"],
                    a["consumed_error_pct"], a["solar_error_pct"]))
     print(f"{result['records_in']} records in, {result['records_out']} twin records out; "
-          f"twin {result['twin_cpu_s']:.3f} s CPU, {result['wall_s']:.3f} s in all")
+          f"twin {result['twin_cpu_s']:.3f} s CPU, reading the log {result['read_cpu_s']:.3f} "
+          f"s CPU, {result['wall_s']:.3f} s in all")
     _write_json(args.json, result)
     return EXIT_OK
 

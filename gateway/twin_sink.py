@@ -2,11 +2,18 @@
 and publishes what it returns (``/twin/state``, ``/twin/energy``, ...) back onto the Bus,
 so the twin is logged and shipped like any instrument. A new model (pushed from the
 cloud) is swapped in on the sink's own thread, between two records: nothing is dropped.
+
+Records reach the Bus in arrival order, not measurement order (a DAQ block mean is
+stamped at its window's centre and arrives a block later than the GPS fix of the same
+instant). The twin wants measurement order, as a replay gives it, so the sink holds
+records for ``reorder_s`` of record time and releases them sorted.
 """
 
 from __future__ import annotations
 
 import hashlib
+import heapq
+import itertools
 import logging
 import threading
 from collections.abc import Callable
@@ -58,10 +65,15 @@ class TwinSink:
     name = "twin"
 
     def __init__(self, twin: Any, publish: Callable[[Record], None],
-                 now_ns: Callable[[], int]) -> None:
+                 now_ns: Callable[[], int], reorder_s: float = 2.0) -> None:
         self.twin = twin
         self.publish = publish
         self.now_ns = now_ns
+        self.reorder_ns = int(reorder_s * 1e9)
+        self._heap: list[tuple[int, int, Record]] = []
+        self._seq = itertools.count()
+        self._newest_ns: int | None = None
+        self.late = 0  # records older than the reorder window when they came
         self._pending: Any = None
         self._lock = threading.Lock()
         self.records_in = 0
@@ -81,11 +93,28 @@ class TwinSink:
         self._announce(getattr(self.twin, "model", None), "loaded")
 
     def handle(self, record: Record) -> None:
-        """Step the twin on one record; publish what it produced."""
+        """Queue one record in measurement order; step the twin on those now due."""
         self._apply_pending()
         if record.t_ns is None or record.topic.startswith("/twin/"):
             return
         self.records_in += 1
+        t = record.t_ns
+        if self._newest_ns is None or t > self._newest_ns:
+            self._newest_ns = t
+        elif t < self._newest_ns - self.reorder_ns:
+            self.late += 1
+        heapq.heappush(self._heap, (t, next(self._seq), record))
+        self._release(self._newest_ns - self.reorder_ns)
+
+    def _release(self, up_to_ns: int | None) -> None:
+        """Step the twin on every held record up to ``up_to_ns`` (None: all of them)."""
+        heap = self._heap
+        while heap and (up_to_ns is None or heap[0][0] <= up_to_ns):
+            _, _, record = heapq.heappop(heap)
+            self._step(record)
+
+    def _step(self, record: Record) -> None:
+        assert record.t_ns is not None
         out = self.twin.on_record(record.topic, record.t_ns, record.data)
         if out:
             now = self.now_ns()
@@ -102,7 +131,8 @@ class TwinSink:
         self._apply_pending()
 
     def stop(self) -> None:
-        """Apply a swap still pending, so its answer stays true."""
+        """Step the twin on what it still holds; apply a swap still pending."""
+        self._release(None)
         self._apply_pending()
 
     def swap_model(self, model: Any) -> dict[str, Any]:
@@ -141,4 +171,4 @@ class TwinSink:
     def status(self) -> dict[str, Any]:
         """For ``/gateway/health``."""
         return {"records_in": self.records_in, "records_out": self.records_out,
-                "swaps": self.swaps}
+                "held": len(self._heap), "late": self.late, "swaps": self.swaps}

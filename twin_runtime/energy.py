@@ -13,28 +13,47 @@ J_PER_KWH = 3.6e6
 
 
 class Integrator:
-    """Trapezoid integral of a power sampled at increasing times (J)."""
+    """Trapezoid integral of a power sampled at increasing times (J).
 
-    __slots__ = ("_p_w", "_t_s", "energy_j", "max_gap_s")
+    A gap longer than ``max_gap_s`` between two samples is not integrated: nobody knows
+    what the power did there. The time it covers is counted in ``gap_s``, and the twin
+    leaves the same stretch out of its own integral (:meth:`skip`), so measured and
+    predicted energy always cover the same time.
+    """
 
-    def __init__(self, max_gap_s: float = 10.0) -> None:
+    __slots__ = ("_p_w", "_t_s", "energy_j", "gap_s", "max_gap_s")
+
+    def __init__(self, max_gap_s: float = 3.0) -> None:
         self.energy_j = 0.0
+        self.gap_s = 0.0
         self._t_s: float | None = None
         self._p_w = 0.0
         self.max_gap_s = max_gap_s
 
     def add(self, t_s: float, power_w: float) -> None:
-        """Add a sample; a gap longer than ``max_gap_s`` is bridged by holding the last value."""
+        """Add a sample; the stretch since the last one is integrated unless it is a gap."""
         if self._t_s is not None:
             dt = t_s - self._t_s
             if dt <= 0:
                 return
             if dt > self.max_gap_s:
-                self.energy_j += self._p_w * dt
+                self.gap_s += dt
             else:
                 self.energy_j += 0.5 * (power_w + self._p_w) * dt
         self._t_s = t_s
         self._p_w = power_w
+
+    def skip(self, t_s: float, power_w: float) -> None:
+        """Move to ``t_s`` without integrating the stretch since the last sample."""
+        if self._t_s is not None and t_s > self._t_s:
+            self.gap_s += t_s - self._t_s
+        self._t_s = t_s
+        self._p_w = power_w
+
+    def covers(self, t_s: float) -> bool:
+        """True when the last sample is recent enough that the stretch up to ``t_s`` is
+        integrated once the next sample comes."""
+        return self._t_s is not None and t_s - self._t_s <= self.max_gap_s
 
     @property
     def kwh(self) -> float:
@@ -97,10 +116,11 @@ class EnergyAccount:
     )
 
     def __init__(self, warmup_s: float = 300.0, min_kwh: float = 1e-3) -> None:
+        # The twin's own samples never gap: what it leaves out it says with skip().
         self.measured_consumed = Integrator()
-        self.twin_consumed = Integrator()
+        self.twin_consumed = Integrator(max_gap_s=float("inf"))
         self.measured_solar = Integrator()
-        self.twin_solar = Integrator()
+        self.twin_solar = Integrator(max_gap_s=float("inf"))
         self.warmup_s = warmup_s
         self.min_kwh = min_kwh
         self._t0_s: float | None = None

@@ -359,8 +359,15 @@ class Twin:
 
         # --- energy
         acct = self.energy_account
-        acct.twin_consumed.add(t_s, p_bus_twin)
-        acct.twin_solar.add(t_s, p_pv_twin)
+        # Only where the measurement exists: a stretch the bus or array sensor did not
+        # cover (a DAQ restart, an unplugged board) is left out of both sides.
+        for twin_side, measured, power in ((acct.twin_consumed, acct.measured_consumed,
+                                            p_bus_twin),
+                                           (acct.twin_solar, acct.measured_solar, p_pv_twin)):
+            if measured.covers(t_s):
+                twin_side.add(t_s, power)
+            else:
+                twin_side.skip(t_s, power)
         acct.tick(t_s)
 
         # --- learning on this interval's measurements
@@ -513,6 +520,9 @@ class Twin:
             # measured consumption is then a lower bound, not the truth
             "bus_current_clipped_fraction": self._bus_clipped_steps / max(1, self._steps),
             "aux_updates": self._aux.updates,
+            # seconds the bus / array sensors left uncovered (left out of both sides)
+            "bus_unmeasured_s": self.energy_account.measured_consumed.gap_s,
+            "pv_unmeasured_s": self.energy_account.measured_solar.gap_s,
             "consumed_error_after_warmup_pct": warm.get("consumed_error_pct"),
             "solar_error_after_warmup_pct": warm.get("solar_error_pct"),
         }

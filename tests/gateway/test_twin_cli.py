@@ -80,7 +80,7 @@ def test_replay_equals_the_twin_fed_directly(drive: Path) -> None:
 def test_fit_writes_a_model_that_replay_and_the_gateway_load(
         capsys: pytest.CaptureFixture[str], drive: Path, tmp_path: Path) -> None:
     model = tmp_path / "model.json"
-    status, text, err = run(capsys, "fit", str(drive), "-o", str(model), "--kt", "1.2",
+    status, _, err = run(capsys, "fit", str(drive), "-o", str(model), "--kt", "1.2",
                             "--json", str(tmp_path / "fit.json"))
     assert status == 0, err
     metrics = json.loads((tmp_path / "fit.json").read_text())
@@ -153,3 +153,23 @@ def test_a_model_file_round_trips_through_save(tmp_path: Path) -> None:
     m = load_twin_model(None)
     save_model(m, tmp_path / "m.json")
     assert load_twin_model(tmp_path / "m.json").to_bytes() == m.to_bytes()
+
+
+def test_the_sink_restores_measurement_order_within_its_window() -> None:
+    plant = VehiclePlant(load_scenario("paper-track-40kmh"))
+    records = list(plant_records(plant, 180.0, seed=4))
+    # Arrival order: every DAQ topic a second late, as block means arrive after the GPS.
+    late = {"/power/bus", "/power/pv", "/env/light", "/env/temperature", "/env/wind"}
+    arrival = sorted(records, key=lambda r: r[1] + (1_000_000_000 if r[0] in late else 0))
+    assert arrival != records
+    results = []
+    for stream, reorder in ((records, 2.0), (arrival, 2.0), (arrival, 0.0)):
+        sink = TwinSink(Twin(), lambda r: None, lambda: 0, reorder_s=reorder)
+        for topic, t_ns, d in stream:
+            sink.handle(Record(topic, t_ns, d))
+        sink.stop()
+        results.append((sink.energy(), sink.late))
+    (ordered, _), (restored, late_n), (raw, raw_late) = results
+    assert late_n == 0 and raw_late > 0
+    assert restored == ordered  # the twin saw exactly what a replay shows it
+    assert raw != ordered

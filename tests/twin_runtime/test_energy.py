@@ -8,20 +8,46 @@ from twin_runtime.energy import EnergyAccount, Integrator, error_pct
 
 
 def test_trapezoid_exact_for_linear_power() -> None:
-    it = Integrator()
+    it = Integrator(max_gap_s=60.0)
     for k in range(0, 3601, 10):
         it.add(float(k), 1000.0 + k)  # ∫₀³⁶⁰⁰ (1000 + t) dt
     assert it.energy_j == pytest.approx(1000 * 3600 + 3600**2 / 2)
     assert it.kwh == pytest.approx((1000 * 3600 + 3600**2 / 2) / 3.6e6)
 
 
-def test_out_of_order_samples_ignored_and_gaps_bridged() -> None:
+def test_out_of_order_samples_ignored_and_gaps_left_out() -> None:
     it = Integrator(max_gap_s=5.0)
     it.add(0.0, 100.0)
     it.add(1.0, 100.0)
     it.add(0.5, 1e9)  # late sample: ignored
-    it.add(21.0, 300.0)  # gap: last value held over it
-    assert it.energy_j == pytest.approx(100 + 100 * 20)
+    it.add(21.0, 300.0)  # a 20 s gap: nobody knows the power there, so it is not integrated
+    it.add(22.0, 300.0)
+    assert it.energy_j == pytest.approx(100 + 300)
+    assert it.gap_s == pytest.approx(20.0)
+    assert it.covers(26.9) and not it.covers(27.1)
+
+
+def test_skip_moves_on_without_integrating() -> None:
+    it = Integrator(max_gap_s=float("inf"))
+    it.add(0.0, 100.0)
+    it.skip(10.0, 5000.0)
+    it.add(11.0, 5000.0)
+    assert it.energy_j == pytest.approx(5000.0) and it.gap_s == pytest.approx(10.0)
+
+
+def test_the_twin_leaves_out_what_the_measurement_did_not_cover() -> None:
+    acct = EnergyAccount(warmup_s=0.0)
+    for k in range(0, 101):
+        t = float(k)
+        if not 30 <= t <= 60:  # the bus sensor's records stop for 31 s
+            acct.measured_consumed.add(t, 2000.0)
+        side = acct.twin_consumed
+        (side.add if acct.measured_consumed.covers(t) else side.skip)(t, 2000.0)
+    measured, twin = acct.measured_consumed.energy_j, acct.twin_consumed.energy_j
+    assert measured == pytest.approx(2000.0 * 68)  # 0..29 and 61..100
+    # Until the bus sensor's silence exceeds max_gap_s (3 s) the twin cannot know it is a
+    # gap, and its own step closes one second late: at most 4 s of difference per gap.
+    assert measured < twin <= measured + 2000.0 * 4
 
 
 def test_error_pct_null_until_nontrivial() -> None:
