@@ -13,8 +13,9 @@ from __future__ import annotations
 import logging
 import math
 import re
+import struct
 from collections import Counter
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -22,6 +23,7 @@ from typing import Any
 
 import cantools
 from cantools.database.can import Database, Message
+from cantools.database.conversion import IdentityConversion
 
 from drivers.can_frame import CanFrame, error_kinds
 from gateway.errors import ConfigError
@@ -261,6 +263,56 @@ class SignalMap:
 
 # -- decoding ----------------------------------------------------------------------------
 
+SignalValues = dict[str, int | float]
+_INT_CODES = {8: "b", 16: "h", 32: "i", 64: "q"}
+_FLOAT_CODES = {32: "f", 64: "d"}
+
+
+def struct_decoder(message: Message) -> Callable[[bytes], SignalValues] | None:
+    """A ``struct`` decoder equal to ``message.decode(data, decode_choices=False)`` for a
+    message of whole-byte little-endian integer/float signals without scaling (every
+    WaveSculptor22 broadcast); None for anything else (cantools decodes those).
+
+    ``data`` must hold at least ``message.length`` bytes; excess bytes are ignored, as
+    cantools does.
+    """
+    if message.is_multiplexed() or not message.signals:
+        return None
+    fields: list[tuple[int, str, str, int]] = []  # (first byte, struct code, name, size)
+    for sig in message.signals:
+        if sig.byte_order != "little_endian" or sig.start % 8 \
+                or type(sig.conversion) is not IdentityConversion:
+            return None
+        if sig.is_float:
+            code = _FLOAT_CODES.get(sig.length)
+        else:
+            code = _INT_CODES.get(sig.length)
+            if code is not None and not sig.is_signed:
+                code = code.upper()
+        if code is None:
+            return None
+        fields.append((sig.start // 8, code, sig.name, sig.length // 8))
+    by_position = sorted(fields)
+    fmt, position = "<", 0
+    for first, code, _name, size in by_position:
+        if first < position:
+            return None  # overlapping signals
+        fmt += "x" * (first - position) + code
+        position = first + size
+    if position > message.length:
+        return None
+    unpack = struct.Struct(fmt).unpack_from
+    names = tuple(name for _, _, name, _ in fields)  # cantools' key order: the DBC's
+    positions = tuple(name for _, _, name, _ in by_position)
+    order = tuple(positions.index(name) for name in names)
+    if len(names) == 2:  # every WS22 broadcast: a literal dict is 3x faster than zip
+        (a, b), (i, j) = names, order
+        return lambda data: {a: (v := unpack(data))[i], b: v[j]}
+    if names == positions:
+        return lambda data: dict(zip(names, unpack(data), strict=True))
+    return lambda data: dict(zip(names, map(unpack(data).__getitem__, order), strict=True))
+
+
 
 @dataclass(slots=True)
 class _Entry:
@@ -272,6 +324,7 @@ class _Entry:
     state: tuple[tuple[str, str, float], ...]  # (field, signal, scale)
     sign_signal: str | None
     trigger: bool
+    fast: Callable[[bytes], SignalValues] | None = None  # struct_decoder(message)
 
 
 @dataclass
@@ -327,7 +380,7 @@ class MotorDecoder:
                 trigger = smap.trigger == msg.name
             key = msg.frame_id | (1 << 29) if msg.is_extended_frame else msg.frame_id
             self._by_dbc_key[key] = _Entry(msg, "/motor/" + msg.name, msg.length,
-                                           tuple(state), sign, trigger)
+                                           tuple(state), sign, trigger, struct_decoder(msg))
 
     def _entry(self, frame: CanFrame) -> _Entry | None:
         key = frame.key
@@ -377,7 +430,9 @@ class MotorDecoder:
             c.errors["short_frame"] += 1
             return out
         try:
-            values = entry.message.decode(frame.data, decode_choices=False)
+            fast = entry.fast
+            values = fast(frame.data) if fast is not None else entry.message.decode(
+                frame.data, decode_choices=False)
         except Exception:  # a DBC quirk (e.g. a bad multiplexer value) must not stop us
             c.errors["undecodable"] += 1
             return out

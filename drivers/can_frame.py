@@ -37,7 +37,7 @@ CAN_ERR_CRTL_TX_PASSIVE = 0x20
 CAN_ERR_CRTL_ACTIVE = 0x40
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True, slots=True, init=False)
 class CanFrame:
     """A classic CAN frame: data frame, remote request (``remote``) or error frame.
 
@@ -51,18 +51,27 @@ class CanFrame:
     error: bool = False
     dlc: int = field(default=-1)
 
-    def __post_init__(self) -> None:
-        limit = MAX_EXT_ID if self.extended else MAX_STD_ID
-        if not 0 <= self.arbitration_id <= limit:
-            raise ValueError(f"CAN id 0x{self.arbitration_id:X} out of range (max 0x{limit:X})")
-        if len(self.data) > MAX_DLC:
-            raise ValueError(f"{len(self.data)} data bytes; classic CAN carries at most 8")
-        if self.dlc < 0:
-            object.__setattr__(self, "dlc", len(self.data))
-        elif self.dlc > MAX_DLC:
-            raise ValueError(f"DLC {self.dlc} out of range 0..8")
-        if self.remote and self.data:
+    def __init__(self, arbitration_id: int, data: bytes = b"", extended: bool = False,
+                 remote: bool = False, error: bool = False, dlc: int = -1) -> None:
+        limit = MAX_EXT_ID if extended else MAX_STD_ID
+        if not 0 <= arbitration_id <= limit:
+            raise ValueError(f"CAN id 0x{arbitration_id:X} out of range (max 0x{limit:X})")
+        if len(data) > MAX_DLC:
+            raise ValueError(f"{len(data)} data bytes; classic CAN carries at most 8")
+        if dlc < 0:
+            dlc = len(data)
+        elif dlc > MAX_DLC:
+            raise ValueError(f"DLC {dlc} out of range 0..8")
+        if remote and data:
             raise ValueError("a remote frame carries no data")
+        # The slots' own setters: a third of the cost of frozen-dataclass assignment
+        # (one frame per received CAN frame).
+        _SET_ID(self, arbitration_id)
+        _SET_DATA(self, data)
+        _SET_EXTENDED(self, extended)
+        _SET_REMOTE(self, remote)
+        _SET_ERROR(self, error)
+        _SET_DLC(self, dlc)
 
     @property
     def key(self) -> int:
@@ -70,8 +79,38 @@ class CanFrame:
         return self.arbitration_id | (1 << 29) if self.extended else self.arbitration_id
 
 
+_SET_ID = CanFrame.arbitration_id.__set__  # type: ignore[attr-defined]
+_SET_DATA = CanFrame.data.__set__  # type: ignore[attr-defined]
+_SET_EXTENDED = CanFrame.extended.__set__  # type: ignore[attr-defined]
+_SET_REMOTE = CanFrame.remote.__set__  # type: ignore[attr-defined]
+_SET_ERROR = CanFrame.error.__set__  # type: ignore[attr-defined]
+_SET_DLC = CanFrame.dlc.__set__  # type: ignore[attr-defined]
+
+
+class FrameMessage(can.Message):
+    """A python-can message that also carries the :class:`CanFrame` it was built from, so
+    :func:`from_message` returns that frame instead of building another (the slcan
+    reader makes these; nobody may change one afterwards). Copies are plain messages."""
+
+    __slots__ = ("frame",)
+
+
+def frame_message(frame: CanFrame, *, timestamp: float = 0.0, channel: object = None
+                  ) -> FrameMessage:
+    """:func:`to_message` that keeps ``frame`` on the message (see :class:`FrameMessage`)."""
+    msg = FrameMessage(arbitration_id=frame.arbitration_id, is_extended_id=frame.extended,
+                       is_remote_frame=frame.remote, is_error_frame=frame.error,
+                       dlc=frame.dlc, data=None if frame.remote else frame.data,
+                       timestamp=timestamp, channel=channel)
+    msg.frame = frame
+    return msg
+
+
+
 def from_message(msg: can.Message) -> CanFrame:
     """A python-can message as a :class:`CanFrame` (CAN FD payloads are cut to 8 bytes)."""
+    if type(msg) is FrameMessage:
+        return msg.frame
     data = b"" if msg.is_remote_frame else bytes(msg.data[:MAX_DLC])
     extended = bool(msg.is_extended_id)
     ident = msg.arbitration_id & (MAX_EXT_ID if extended else MAX_STD_ID)

@@ -10,6 +10,7 @@ can_motor_controller.md §3. Malformed input never raises out of ``feed``: it is
 
 from __future__ import annotations
 
+import binascii
 from collections import Counter
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -54,6 +55,7 @@ TIMESTAMP_WRAP_MS = 60_000
 #: Longest classic line is 31 bytes with CR (§3); anything longer is garbage.
 MAX_LINE = 40
 _HEX = frozenset(b"0123456789ABCDEFabcdef")
+_HEX_DIGITS = b"0123456789ABCDEFabcdef"  # for bytes.translate(None, ...): deletes them
 _ID_DIGITS = {ord("t"): 3, ord("r"): 3, ord("T"): 8, ord("R"): 8}
 
 
@@ -84,7 +86,7 @@ def encode_frame(frame: CanFrame, timestamp_ms: int | None = None) -> bytes:
 
 
 def _is_hex(chunk: bytes) -> bool:
-    return bool(chunk) and all(c in _HEX for c in chunk)
+    return bool(chunk) and not chunk.translate(None, _HEX_DIGITS)
 
 
 def parse_frame(line: bytes, *, allow_timestamp: bool = True) -> tuple[CanFrame, int | None]:
@@ -92,6 +94,27 @@ def parse_frame(line: bytes, *, allow_timestamp: bool = True) -> tuple[CanFrame,
 
     Raises :class:`ProtocolError` naming what is wrong and where.
     """
+    # Fast path: a well-formed t/T data frame (all digits hex, lengths right). Anything
+    # else, including every malformed line, goes through the checks below.
+    kind = line[0] if line else 0
+    if kind == 0x74 or kind == 0x54:  # t, T
+        n_id = 3 if kind == 0x74 else 8
+        n = len(line)
+        if n >= 2 + n_id and not line[1:].translate(None, _HEX_DIGITS):
+            dlc = line[1 + n_id] - 0x30
+            end = 2 + n_id + 2 * dlc
+            if 0 <= dlc <= MAX_DLC and (n == end or (n == end + 4 and allow_timestamp)):
+                ident = int(line[1:1 + n_id], 16)
+                stamp = int(line[end:], 16) if n > end else None
+                if ident <= (0x7FF if kind == 0x74 else 0x1FFF_FFFF) and (
+                        stamp is None or stamp < TIMESTAMP_WRAP_MS):
+                    return CanFrame(ident, binascii.unhexlify(line[2 + n_id:end]),
+                                    kind == 0x54, False, dlc=dlc), stamp
+    return _parse_frame_checked(line, allow_timestamp)
+
+
+def _parse_frame_checked(line: bytes, allow_timestamp: bool) -> tuple[CanFrame, int | None]:
+    """:func:`parse_frame` step by step, raising a ProtocolError that says what is wrong."""
     if not line or line[0] not in _ID_DIGITS:
         raise ProtocolError(f"not a frame line: {line[:12]!r}")
     kind = line[0]
@@ -171,13 +194,23 @@ class _LineSplitter:
 
     def split(self, data: bytes) -> list[tuple[bytes, int]]:
         """Complete lines with their terminator byte (CR or BEL)."""
+        if 7 not in data and not self._discarding:
+            # The common case: CR-terminated lines only, none overlong.
+            parts = bytes(data).split(b"\r")
+            if self._buf:
+                parts[0] = bytes(self._buf) + parts[0]
+            if max(map(len, parts)) <= self.max_line:
+                self._buf[:] = parts.pop()
+                return [(line, 13) for line in parts]
         out: list[tuple[bytes, int]] = []
         buf = self._buf
         start = 0
         n = len(data)
+        bel = -2
         while start < n:
             cr = data.find(13, start)
-            bel = data.find(7, start)
+            if bel < start and bel != -1:  # look for the next BEL only once per BEL
+                bel = data.find(7, start)
             end = cr if bel < 0 or 0 <= cr < bel else bel
             if end < 0:
                 self._append(data[start:])

@@ -14,7 +14,8 @@ from __future__ import annotations
 import logging
 import math
 import threading
-from collections.abc import Callable, Mapping
+import time
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import MappingProxyType
@@ -48,11 +49,20 @@ from gateway.record import Record
 log = logging.getLogger(__name__)
 
 Publish = Callable[[Record], None]
+PublishMany = Callable[[Sequence[Record]], None]
 #: The WS22 halts motor control this long after the last drive command (spec §1.6).
 DRIVE_TIMEOUT_S = 0.25
 MITSUBA_REQUEST_ID = 0x08F89540
 POLL_MODES = ("none", "rtr", "mitsuba")
 LINK_ERRORS = (can.CanError, OSError)
+#: Interfaces whose ``msg.timestamp`` is host wall-clock receive time (SocketCAN: the
+#: kernel's; virtual: the sender's; slcan: parse time), so a frame's age can be trusted.
+HOST_TIMESTAMPED = frozenset({"socketcan", "virtual", "slcan"})
+#: The receive linger by interface when the settings leave it unset: where frames carry
+#: their own receive time, waiting for a batch costs no timestamp accuracy.
+DEFAULT_RX_LINGER_S: Mapping[str, float] = MappingProxyType({"socketcan": 0.02,
+                                                             "virtual": 0.02})
+MAX_FRAME_AGE_S = 0.5  # older (or from another clock): stamp with the time of handling
 BUS_STATES = ("active", "warning", "passive", "bus_off")
 
 
@@ -107,6 +117,10 @@ class CanSettings:
     status_poll_s: float = 1.0
     stall_s: float = 2.0
     bus_options: Mapping[str, Any] = field(default_factory=lambda: MappingProxyType({}))
+    #: After a frame that arrived while the reader was idle, the Notifier thread waits
+    #: this long so the next frames are handled as one batch (one thread wake-up per
+    #: period instead of per frame). None: :data:`DEFAULT_RX_LINGER_S` of the interface.
+    rx_linger_s: float | None = None
 
 
 def settings_from_config(c: Any) -> CanSettings:
@@ -115,6 +129,9 @@ def settings_from_config(c: Any) -> CanSettings:
     bus_options: dict[str, Any] = {}
     if c.interface == "slcan":
         bus_options = {"tty_baudrate": c.tty_baudrate, "sleep_after_open": c.sleep_after_open_s}
+        rx_batch_s = getattr(c, "rx_batch_s", 0.0)  # not every config version has it
+        if rx_batch_s:
+            bus_options["rx_batch_s"] = rx_batch_s
     signals = {f: getattr(c.signals, f) for f in (*MOTOR_STATE_FIELDS, "bus_current_sign",
                                                   "trigger") if getattr(c.signals, f, "")}
     return CanSettings(
@@ -129,7 +146,8 @@ def settings_from_config(c: Any) -> CanSettings:
                             velocity_rpm=c.drive.velocity_rpm, current=c.drive.current,
                             bus_current=c.drive.bus_current),
         status_poll_s=c.status_poll_s, stall_s=c.stall_s,
-        bus_options=MappingProxyType(bus_options))
+        bus_options=MappingProxyType(bus_options),
+        rx_linger_s=getattr(c, "rx_linger_s", None))  # not every config version has it
 
 
 def check_drive(drive: DriveSettings, prefix: str = "drive") -> None:
@@ -341,6 +359,21 @@ def open_bus(settings: CanSettings, on_status: Callable[[int], None] | None = No
     return can.Bus(interface=settings.interface, channel=settings.channel, **kwargs)
 
 
+def batch_publisher(publish: Publish) -> PublishMany:
+    """The batch form of ``publish``: ``publish_many`` of the object whose bound
+    ``publish`` method it is (the gateway Bus: one queue hand-off per frame, not per
+    record), else a loop over ``publish``."""
+    many = getattr(getattr(publish, "__self__", None), "publish_many", None)
+    if callable(many) and getattr(publish, "__name__", "") == "publish":
+        return many  # type: ignore[no-any-return]
+
+    def publish_each(records: Sequence[Record]) -> None:
+        for record in records:
+            publish(record)
+
+    return publish_each
+
+
 BusFactory = Callable[[CanSettings, Callable[[int], None], Callable[[], None]], can.BusABC]
 
 
@@ -369,6 +402,7 @@ class MotorCanDriver:
         self.name = name
         self.settings = settings
         self.publish = publish
+        self._publish_many = batch_publisher(publish)
         self.clock = clock
         self.counters = DeviceCounters(name)
         if database is None:
@@ -400,6 +434,13 @@ class MotorCanDriver:
                 raise ConfigError(str(exc)) from None
             self.commander = DriveCommander(settings.drive, database, self.id_map)
         self.states = BusStateTracker(self.counters)
+        linger = settings.rx_linger_s
+        if linger is None:
+            linger = DEFAULT_RX_LINGER_S.get(settings.interface, 0.0)
+        if not 0.0 <= linger <= 0.1:
+            raise ConfigError(f"rx_linger_s = {linger!r}; must be 0 (off) .. 0.1 s")
+        self.rx_linger_s = linger
+        self._host_stamped = settings.interface in HOST_TIMESTAMPED
         self.bus: can.BusABC | None = None
         self.notifier: can.Notifier | None = None
         self.tx_frames = 0
@@ -497,6 +538,12 @@ class MotorCanDriver:
                 self.counters.error("bad_frame")
             return
         t_ns = self.clock.now_ns()
+        age_s = -1.0
+        if self._host_stamped:
+            # Stamp with the interface's receive time: exact however late we handle it.
+            age_s = time.time() - msg.timestamp
+            if 0.0 < age_s < MAX_FRAME_AGE_S:
+                t_ns -= int(age_s * self.clock.speedup * 1e9)
         try:
             with self._lock:  # counts and bus state change together: health is consistent
                 records = self.decoder.decode(frame, t_ns, t_ns)
@@ -506,11 +553,16 @@ class MotorCanDriver:
                 else:
                     self._last_frame_ns = t_ns
                     self.states.on_frame()
-            for rec in records:
-                self.publish(rec)
+            self._publish_many(records)
         except Exception:  # a bug must not end the Notifier thread
             log.exception("%s: frame handling failed", self.name)
             self.counters.error("internal")
+        linger = self.rx_linger_s
+        if linger and 0.0 <= age_s < linger / 2:
+            # A fresh frame: the reader had been waiting, so the queue is empty. Let the
+            # next frames gather (a backlog is old and handled without waiting). A plain
+            # sleep: an Event.wait costs twice its CPU here, and stop() can wait 0.1 s.
+            time.sleep(linger)
 
     def _on_bus_error(self, exc: Exception) -> None:
         if isinstance(exc, ValueError) and not isinstance(exc, can.CanError):

@@ -6,7 +6,8 @@ when it rotates or the sink stops. Every ``flush_interval_s`` the open chunk is 
 and fsynced, so a crash loses at most one interval and the file reads back with
 :mod:`gateway.log_reader`. An fsync or write failure is fatal for that segment only: it
 is closed without being called durable and the next record opens a new one
-(mcap_logging.md §9, rules 2, 3, 8).
+(mcap_logging.md §9, rules 2, 3, 8). The bytes are written by
+:class:`gateway.mcap_writer.ChunkWriter`, which writes what mcap's ``Writer`` writes.
 """
 
 from __future__ import annotations
@@ -26,11 +27,12 @@ from pathlib import Path
 from typing import Any, BinaryIO
 
 from mcap.well_known import MessageEncoding, SchemaEncoding
-from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
+from mcap.writer import LIBRARY_IDENTIFIER, CompressionType
 
 from gateway import topics
 from gateway.clock import NS_PER_S, Clock
 from gateway.errors import ConfigError, LogError
+from gateway.mcap_writer import ChunkWriter
 from gateway.record import Record, dumps_data
 from gateway.retention import Retention
 
@@ -163,7 +165,7 @@ class _Segment:
     index: int
     path: Path
     file: BinaryIO
-    writer: Writer
+    writer: ChunkWriter
     opened_mono_ns: int
     last_flush_mono_ns: int
     durable_bytes: int = 0
@@ -222,8 +224,10 @@ class McapSink:
         retention: Retention | None = None,
         retention_check_s: float = 5.0,
         fsync_fn: Callable[[int], None] | None = None,
+        max_linger_s: float = 0.5,
     ) -> None:
         self.name = name
+        self._max_linger_s = max_linger_s
         self.vehicle_id = check_id(vehicle_id, "vehicle_id")
         self.session_id = check_id(session_id, "session_id")
         self.directory = session_dir(data_dir, vehicle_id, session_id)
@@ -274,6 +278,7 @@ class McapSink:
         self._compression = _COMPRESSION[compression]
         self._attachments = tuple((n, t, bytes(d)) for n, t, d in attachments)
         self._attachments_pending = bool(self._attachments)
+        self._late_attachments: list[tuple[str, str, bytes]] = []  # for the next segment
         self._metadata = dict(metadata)
         self._segment: _Segment | None = None
         self._next_index = 1
@@ -303,10 +308,94 @@ class McapSink:
 
     def handle(self, record: Record) -> None:
         """Write one record to the open segment (opening one if needed)."""
+        self.handle_many((record,))
+
+    def handle_many(self, records: Sequence[Record]) -> None:
+        """Write ``records`` in order, as :meth:`handle` would one by one.
+
+        Records on channels the open segment already has, with valid times and finite
+        data, take a fast path: one JSON encoding and one packed Message record each,
+        counters merged once per batch. Anything else (a new channel, a bad record, no
+        open segment, refusing) goes through :meth:`_handle_one`.
+        """
         if self._stopped:
             raise RuntimeError(f"sink {self.name} is stopped")
         if not self._started:
             self.start()
+        i, n = 0, len(records)
+        while i < n:
+            seg = self._segment
+            if seg is not None and self._refusing is None:
+                i = self._write_run(seg, records, i)
+                if i >= n:
+                    break
+            self._handle_one(records[i])
+            i += 1
+        self._service()
+
+    def _write_run(self, seg: _Segment, records: Sequence[Record], i: int) -> int:
+        """Write records from ``i`` on while they fit the fast path; returns the index of
+        the first record it did not write (``len(records)`` when it wrote them all)."""
+        channels = seg.channels
+        known = self._known
+        sequences = self._sequences
+        per_topic: dict[str, int] = {}
+        add = seg.writer.add_message
+        n = len(records)
+        start = i
+        try:
+            while i < n:
+                record = records[i]
+                topic = record.topic
+                channel_id = channels.get(topic)
+                if channel_id is None:
+                    break
+                publish_ns = record.t_ns
+                log_ns = record.recv_ns
+                if log_ns is None:
+                    log_ns = publish_ns
+                if publish_ns is None:
+                    publish_ns = log_ns
+                if type(log_ns) is not int or type(publish_ns) is not int \
+                        or not (0 <= log_ns < _U64_LIMIT and 0 <= publish_ns < _U64_LIMIT):
+                    break  # None or out of range: _prepare decides
+                try:
+                    payload = dumps_data(record.data)
+                except (TypeError, ValueError):
+                    break
+                sequence = sequences.get(topic, 0) + 1
+                if sequence >= SEQUENCE_LIMIT:
+                    sequence = 1
+                sequences[topic] = sequence
+                add(channel_id, log_ns, payload, publish_ns, sequence)
+                per_topic[topic] = per_topic.get(topic, 0) + 1
+                i += 1
+        except OSError as exc:
+            i += 1  # the record whose write failed is not retried
+            self._count_written(seg, per_topic, known)
+            self._fail(seg, exc, "write")
+            return i
+        if i > start:
+            self._count_written(seg, per_topic, known)
+        return i
+
+    def _count_written(self, seg: _Segment, per_topic: dict[str, int],
+                       known: dict[str, bool]) -> None:
+        """Fold a run's per-topic counts into the segment and the shared stats."""
+        total = sum(per_topic.values())
+        seg.messages += total
+        with self._lock:
+            stats = self._stats
+            stats.messages += total
+            counts = stats.per_topic
+            for topic, k in per_topic.items():
+                counts[topic] = counts.get(topic, 0) + k
+                if not known[topic]:
+                    stats.unknown_topic_messages += k
+                    stats.unknown_topics.add(topic)
+
+    def _handle_one(self, record: Record) -> None:
+        """The general path of one record: checks, lazy channels, failures, refusal."""
         prepared = self._prepare(record)
         if prepared is None:
             return
@@ -326,13 +415,7 @@ class McapSink:
         try:
             channel_id, new_channel = self._channel(seg, topic)
             sequence = self._next_sequence(topic)
-            seg.writer.add_message(
-                channel_id=channel_id,
-                log_time=log_ns,
-                data=payload,
-                publish_time=publish_ns,
-                sequence=sequence,
-            )
+            seg.writer.add_message(channel_id, log_ns, payload, publish_ns, sequence)
             seg.messages += 1
             with self._lock:
                 stats = self._stats
@@ -362,6 +445,20 @@ class McapSink:
         seg = self._segment
         if seg is not None:
             self._seal(seg, "stop")
+
+    @property
+    def batch_linger_s(self) -> float:
+        """How long :class:`gateway.bus.Bus` may hold records back for one batch: until
+        the next flush is due (records reach the disk only then, so the crash window
+        stays one flush interval), at most ``max_linger_s``. Read on the sink's thread.
+        """
+        seg = self._segment
+        if seg is None or self._stopped:
+            return 0.0
+        left_ns = seg.last_flush_mono_ns + self._flush_ns - self._clock.monotonic_ns()
+        if left_ns <= 0:
+            return 0.0
+        return min(self._clock.wall_seconds(left_ns / NS_PER_S), self._max_linger_s)
 
     # -- what other threads may read ----------------------------------------------
 
@@ -510,7 +607,7 @@ class McapSink:
             index=index,
             path=path,
             file=f,
-            writer=Writer(f, chunk_size=CHUNK_SIZE, compression=self._compression),
+            writer=ChunkWriter(f, chunk_size=CHUNK_SIZE, compression=self._compression),
             opened_mono_ns=now,
             last_flush_mono_ns=now,
         )
@@ -521,6 +618,8 @@ class McapSink:
             self._stats.durable_bytes = 0
         self._segment = seg
         with_attachments = self._attachments_pending
+        with self._lock:
+            late, self._late_attachments = self._late_attachments, []
         try:
             seg.writer.start(
                 profile="", library=f"sungate/{software_version()}; {LIBRARY_IDENTIFIER}"
@@ -534,6 +633,9 @@ class McapSink:
                         create_time=0, log_time=log_ns, name=att_name, media_type=media_type,
                         data=data,
                     )
+            for att_name, media_type, data in late:
+                seg.writer.add_attachment(create_time=0, log_time=self._clock.now_ns(),
+                                          name=att_name, media_type=media_type, data=data)
             self._sync(seg)
             if self._fsync:
                 fsync_dir(self.directory)
@@ -544,6 +646,12 @@ class McapSink:
             self._attachments_pending = False
         log.info("opened segment %s", path)
         return seg
+
+    def attach(self, name: str, media_type: str, data: bytes) -> None:
+        """Attach a file that came up while running (a twin model swapped in) to the next
+        segment; chunks already written are never touched. Safe from any thread."""
+        with self._lock:
+            self._late_attachments.append((name, media_type, bytes(data)))
 
     def _segment_metadata(self, seg: _Segment) -> dict[str, str]:
         """The ``sungate.segment`` record: who wrote this file, and the clock mapping."""

@@ -5,10 +5,11 @@ from __future__ import annotations
 import json
 from collections.abc import Mapping
 from dataclasses import dataclass
+from json.encoder import c_make_encoder, encode_basestring_ascii  # type: ignore[attr-defined]
 from typing import Any
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True, slots=True, init=False)
 class Record:
     """A reading: ``topic``, measurement time ``t_ns`` (UTC ns, gateway clock), ``data``.
 
@@ -20,6 +21,15 @@ class Record:
     t_ns: int | None
     data: Mapping[str, Any]
     recv_ns: int | None = None
+
+    def __init__(self, topic: str, t_ns: int | None, data: Mapping[str, Any],
+                 recv_ns: int | None = None) -> None:
+        # The slots' own setters: half the cost of the generated frozen __init__, which
+        # goes through object.__setattr__ per field (drivers make thousands per second).
+        _SET_TOPIC(self, topic)
+        _SET_T_NS(self, t_ns)
+        _SET_DATA(self, data)
+        _SET_RECV_NS(self, recv_ns)
 
     @property
     def log_ns(self) -> int | None:
@@ -35,6 +45,12 @@ class Record:
         return json.dumps(_finite(self.to_json_obj()), separators=(",", ":"))
 
 
+_SET_TOPIC = Record.topic.__set__  # type: ignore[attr-defined]
+_SET_T_NS = Record.t_ns.__set__  # type: ignore[attr-defined]
+_SET_DATA = Record.data.__set__  # type: ignore[attr-defined]
+_SET_RECV_NS = Record.recv_ns.__set__  # type: ignore[attr-defined]
+
+
 def _finite(value: Any) -> Any:
     """Replace NaN/inf by None, recursively: JSON has no spelling for them."""
     if isinstance(value, float):
@@ -47,11 +63,22 @@ def _finite(value: Any) -> Any:
 
 
 _STRICT = json.JSONEncoder(allow_nan=False, separators=(",", ":"))  # stateless
+# The C encoder behind _STRICT.encode, made once: encode() rebuilds it on every call,
+# which is half the cost of a small record. No circular check (records are trees); a
+# cycle ends in RecursionError and is then reported by _STRICT, which checks.
+_C_ENCODE = None if c_make_encoder is None else c_make_encoder(
+    None, _STRICT.default, encode_basestring_ascii, None, ":", ",", False, False, False)
 
 
 def dumps_data(data: Mapping[str, Any]) -> bytes:
-    """Serialise a record's data for a JSON channel (compact, finite)."""
+    """Serialise a record's data for a JSON channel (compact, finite): the bytes of
+    ``json.dumps(data, separators=(",", ":"))`` with NaN and inf as null."""
+    obj = data if type(data) is dict else dict(data)
     try:  # the common case has nothing to replace: skip the recursive walk
-        return _STRICT.encode(data if type(data) is dict else dict(data)).encode()
+        if _C_ENCODE is not None:
+            return "".join(_C_ENCODE(obj, 0)).encode()
+        return _STRICT.encode(obj).encode()
     except ValueError:  # NaN or inf somewhere
-        return json.dumps(_finite(dict(data)), separators=(",", ":")).encode()
+        return json.dumps(_finite(obj), separators=(",", ":")).encode()
+    except RecursionError:
+        return _STRICT.encode(obj).encode()  # raises ValueError("Circular reference ...")

@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import functools
 import math
 import re
 import statistics
 import struct
+from pathlib import Path
 
 import can
 import cantools
@@ -267,3 +269,56 @@ def test_mitsuba_state_through_the_ubc_dbc(shared_data):
     assert state["speed_rpm"] == 800
     assert state["speed_m_s"] == pytest.approx(800 * 2 * math.pi * 0.28 / 60)
     assert state["heatsink_temp_c"] == 40 and state["phase_current_a"] == 20
+
+
+def _same_values(fast: dict, slow: dict) -> bool:
+    """Equal keys in the same order, equal values of the same type (NaN equals NaN)."""
+    if list(fast) != list(slow):
+        return False
+    for k, a in fast.items():
+        b = slow[k]
+        if type(a) is not type(b):
+            return False
+        if not (a == b or (isinstance(a, float) and math.isnan(a) and math.isnan(b))):
+            return False
+    return True
+
+
+@functools.cache
+def _fast_messages(shared: str) -> list[tuple[str, cantools.database.can.Message, object]]:
+    paths = [can_dbc.builtin_dbc_path("wavesculptor22"), can_dbc.builtin_dbc_path("mitsuba"),
+             Path(shared) / "can" / "wavesculptor_22.karlding.dbc",
+             Path(shared) / "can" / "ubcsolar_brightside_mitsuba.dbc"]
+    return [(p.name, m, f) for p in paths for m in can_dbc.load_dbc(p).messages
+            if (f := can_dbc.struct_decoder(m)) is not None]
+
+
+@given(st.data())
+def test_struct_decoder_equals_cantools_on_every_message(shared_data, data):
+    for name, msg, fast in _fast_messages(str(shared_data)):
+        payload = data.draw(st.binary(min_size=msg.length, max_size=8))
+        assert _same_values(fast(payload), msg.decode(payload, decode_choices=False)), \
+            (name, msg.name, payload.hex())
+
+
+def test_struct_decoder_covers_the_ws22_and_declines_what_it_cannot_do(shared_data):
+    ws22 = can_dbc.load_dbc(can_dbc.builtin_dbc_path("wavesculptor22"))
+    declined = [m.name for m in ws22.messages if can_dbc.struct_decoder(m) is None]
+    assert declined == ["ActiveMotorChange"]  # a 48-bit text field: cantools decodes it
+    ubc = can_dbc.load_dbc(shared_data / "can" / "ubcsolar_brightside_mitsuba.dbc")
+    for msg in ubc.messages:
+        if msg.is_multiplexed() or any(s.scale != 1 or s.offset != 0 or s.start % 8
+                                       for s in msg.signals):
+            assert can_dbc.struct_decoder(msg) is None, msg.name
+    # a message with a gap and signals out of byte order keeps the DBC's key order
+    db = cantools.database.can.Database()
+    sigs = [cantools.database.can.Signal("B", 32, 16, is_signed=True),
+            cantools.database.can.Signal("A", 0, 8)]
+    msg = cantools.database.can.Message(0x123, "Gap", 8, sigs, strict=False)
+    db.messages.append(msg)
+    db.refresh()
+    fast = can_dbc.struct_decoder(msg)
+    assert fast is not None
+    payload = bytes.fromhex("07000000FEFF0000")
+    slow = msg.decode(payload, decode_choices=False)
+    assert fast(payload) == slow == {"B": -2, "A": 7} and list(fast(payload)) == list(slow)

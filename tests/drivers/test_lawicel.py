@@ -153,3 +153,42 @@ def test_timestamp_unwrapper_handles_wraps_and_long_silences():
     assert u.unwrap(59_000, 0) == 59_000
     assert u.unwrap(1_000, 2_000 * ms) == 61_000  # wrapped once
     assert u.unwrap(2_000, (2_000 + 121_000) * ms) == 182_000  # two silent minutes
+
+
+@settings(max_examples=500)
+@given(st.one_of(
+    st.binary(max_size=32),
+    st.builds(lambda f, s: lawicel.encode_frame(f, s)[:-1], frames(),
+              st.none() | st.integers(0, 59999)),
+    st.builds(lambda head, body: head + body, st.sampled_from([b"t", b"T", b"r", b"R"]),
+              st.text("0123456789ABCDEFabcdefG ", max_size=30).map(str.encode)),
+), st.booleans())
+def test_fast_parse_path_agrees_with_the_checked_path(line, allow_timestamp):
+    """parse_frame's fast path gives what the step-by-step checks give, or they raise."""
+    try:
+        expected = lawicel._parse_frame_checked(line, allow_timestamp)
+    except ProtocolError:
+        with pytest.raises(ProtocolError):
+            lawicel.parse_frame(line, allow_timestamp=allow_timestamp)
+        return
+    assert lawicel.parse_frame(line, allow_timestamp=allow_timestamp) == expected
+
+
+@settings(max_examples=300)
+@given(st.lists(st.one_of(frames().map(lawicel.encode_frame),
+                          st.binary(max_size=60),
+                          st.sampled_from([b"\r", b"\a", b"z\r", b"F04\r", b"x" * 50 + b"\r"])),
+                max_size=12),
+       st.data())
+def test_split_gives_what_byte_by_byte_feeding_gives(pieces, data):
+    """The splitter's whole-buffer fast path and its general path agree, on any cut."""
+    wire = b"".join(pieces)
+    cuts = sorted(data.draw(st.lists(st.integers(0, len(wire)), max_size=4)))
+    chunked, one_by_one = lawicel.HostDecoder(), lawicel.HostDecoder()
+    got, want = [], []
+    for a, b in zip([0, *cuts], [*cuts, len(wire)], strict=True):
+        got += chunked.feed(wire[a:b])
+    for i in range(len(wire)):
+        want += one_by_one.feed(wire[i:i + 1])
+    assert got == want
+    assert chunked.stats() == one_by_one.stats() and chunked.buffered == one_by_one.buffered

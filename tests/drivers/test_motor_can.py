@@ -240,3 +240,55 @@ def test_open_bus_passes_interface_options():
         assert bus.recv(1.0) is not None
     finally:
         bus.shutdown()
+
+
+def test_records_of_a_frame_go_to_the_bus_in_one_hand_off():
+    from drivers.motor_can import batch_publisher
+    from gateway.bus import Bus
+    from gateway.record import Record
+
+    bus = Bus()
+    assert batch_publisher(bus.publish) == bus.publish_many
+    sink = Sink()
+    each = batch_publisher(sink)
+    recs = [Record("/can/raw", 1, {}), Record("/motor/Status", 1, {})]
+    each(recs)
+    assert sink.records == recs
+
+
+def test_receive_linger_batches_frames_but_keeps_their_receive_times(channel, stack):
+    from drivers.can_frame import CanFrame, to_message
+
+    clock = Clock()
+    sink = Sink()
+    driver = MotorCanDriver(CanSettings(interface="virtual", channel=channel, rx_linger_s=0.05),
+                            sink, clock)
+    assert driver.rx_linger_s == 0.05
+    start(stack, driver)
+    assert wait_for(lambda: driver.health()["connected"], 5.0)
+    sender = can.Bus(interface="virtual", channel=channel)
+    try:
+        sent_ns = []
+        for i in range(20):
+            sent_ns.append(clock.now_ns())
+            sender.send(to_message(CanFrame(0x123, bytes([i]))))  # unknown id: raw only
+            threading.Event().wait(0.005)
+        assert wait_for(lambda: len(sink.records) >= 20, 5.0)
+    finally:
+        sender.shutdown()
+    raw = [r for r in sink.records if r.topic == "/can/raw"]
+    assert [r.data["data_hex"] for r in raw] == [f"{i:02x}" for i in range(20)]
+    # handled in batches up to 50 ms late, but stamped when each frame arrived
+    errors_ms = [(r.t_ns - s) / 1e6 for r, s in zip(raw, sent_ns, strict=True)]
+    assert max(abs(e) for e in errors_ms) < 3.0, errors_ms
+    assert raw[0].recv_ns == raw[0].t_ns
+
+
+def test_receive_linger_defaults_by_interface():
+    assert MotorCanDriver(CanSettings(interface="virtual", channel="x"), Sink(),
+                          Clock()).rx_linger_s == 0.02
+    assert MotorCanDriver(CanSettings(interface="slcan", channel="x"), Sink(),
+                          Clock()).rx_linger_s == 0.0
+    with pytest.raises(ConfigError, match="rx_linger_s"):
+        MotorCanDriver(CanSettings(interface="virtual", channel="x", rx_linger_s=1.0), Sink(),
+                       Clock())

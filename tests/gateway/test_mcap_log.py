@@ -248,6 +248,26 @@ def test_metadata_in_every_segment_attachments_in_the_first(
             assert attachments == []
 
 
+def test_a_file_attached_while_running_goes_into_the_next_segment(
+    tmp_path: Path, ft: FakeTime, clock: Clock
+) -> None:
+    sink = make_sink(tmp_path, clock, segment_max_s=10.0, fsync=False)
+    sink.start()
+    for k in range(25):
+        ft.advance(1.0)
+        if k == 3:  # a twin model swapped in during the first segment
+            sink.attach("twin-model-m2.json", "application/json", b'{"model_id": "m2"}')
+        sink.handle(record(clock, "/baro", pressure_pa=101325.0, height_m=1.0))
+        sink.tick()
+    sink.stop()
+    found = []
+    for path in sink.segments:
+        with open(path, "rb") as f:
+            found.append([(a.name, a.data) for a in make_reader(f).iter_attachments()])
+    assert found[0] == [] and found[2] == []
+    assert found[1] == [("twin-model-m2.json", b'{"model_id": "m2"}')]
+
+
 def test_first_bytes_are_durable_at_start(
     tmp_path: Path, clock: Clock, fsync_calls: list[tuple[int, int, bool]]
 ) -> None:
@@ -611,3 +631,94 @@ def test_sigkill_loses_only_the_open_chunk(tmp_path: Path) -> None:
     started = time.monotonic()
     info = log_reader.segment_info(path)
     assert not info.sealed and info.message_count == 300 and time.monotonic() - started < 1
+
+
+def test_handle_many_writes_what_handle_writes(tmp_path: Path, ft: FakeTime) -> None:
+    """One batch with new channels, bad records, NaN and an unknown topic mid-way gives
+    the same messages, sequences and counters as the records one by one."""
+
+    def batch(clock: Clock) -> list[Record]:
+        now = clock.now_ns()
+        return [
+            Record("/env/wind", now, {"speed_m_s": 1.0}, now + 1),
+            Record("/env/wind", now + 2, {"speed_m_s": 2.0}),
+            Record("/env/temperature", now + 3, {"temp_c": 20.0}, now + 4),  # new channel
+            Record("/env/wind", -5, {"speed_m_s": 3.0}),  # rejected
+            Record("/env/wind", now + 5, {"speed_m_s": object()}),  # rejected
+            Record("/env/wind", now + 6, {"speed_m_s": float("nan")}),  # null
+            Record("/bench/unknown", now + 7, {"x": 1}),  # schemaless
+            Record("/env/wind", None, {"speed_m_s": 4.0}, now + 8),
+            Record("/env/wind", True, {"speed_m_s": 5.0}),  # bool: the general path decides
+            *(Record("/env/wind", now + 10 + i, {"speed_m_s": float(i)}) for i in range(50)),
+        ]
+
+    results = []
+    for name, many in (("one", False), ("many", True)):
+        clock = Clock(monotonic_ns=ft.monotonic_ns, time_ns=ft.time_ns)
+        sink = McapSink(tmp_path / name, "car1", "sess1", clock=clock, fsync=False)
+        sink.start()
+        records = batch(clock)
+        if many:
+            sink.handle_many(records)
+        else:
+            for r in records:
+                sink.handle(r)
+        sink.stop()
+        _summary, messages = read_indexed(sink.segments[0])
+        got = [(c.topic, m.sequence, m.log_time, m.publish_time, m.data)
+               for _s, c, m in messages]
+        status = sink.status()
+        for key in ("session_dir", "segment_path"):
+            status.pop(key)
+        results.append((got, status))
+    assert results[0] == results[1]
+    got, status = results[1]
+    assert status["messages"] == 57 and status["rejected_records"] == 2
+    assert status["unknown_topic_messages"] == 1
+    assert [s for t, s, *_ in got if t == "/env/wind"] == list(range(1, 56))
+
+
+def test_handle_many_after_a_write_failure_opens_a_new_segment(
+    tmp_path: Path, ft: FakeTime, clock: Clock, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    sink = make_sink(tmp_path, clock, fsync=False)
+    sink.start()
+    sink.handle(record(clock, "/env/wind", speed_m_s=0.0))
+    seg = sink._segment
+    assert seg is not None
+    monkeypatch.setattr(seg.writer, "chunk_size", 0)  # the next message closes a chunk
+
+    def broken_write(data: bytes) -> int:
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(seg.file, "write", broken_write)
+    sink.handle_many([record(clock, "/env/wind", speed_m_s=float(i)) for i in range(5)])
+    sink.stop()
+    status = sink.status()
+    assert status["failed_segments"] == 1 and len(sink.segments) == 2
+    assert "ENOSPC" in status["last_error"]
+    second = [m.data["speed_m_s"] for m in log_reader.iter_messages(sink.segments[1])]
+    assert second == [1.0, 2.0, 3.0, 4.0]  # the record whose write failed is not retried
+
+
+def test_the_bus_may_hold_records_until_the_next_flush(tmp_path: Path, ft: FakeTime,
+                                                       clock: Clock) -> None:
+    """batch_linger_s: the time left to the next flush (records reach the disk only then),
+    capped; 0 without an open segment, so the crash window stays one flush interval."""
+    sink = make_sink(tmp_path, clock, fsync=False, flush_interval_s=1.0, max_linger_s=0.5)
+    assert sink.batch_linger_s == 0.0  # not started
+    sink.start()
+    assert sink.batch_linger_s == 0.5
+    ft.advance(0.7)
+    assert sink.batch_linger_s == pytest.approx(0.3)
+    ft.advance(0.4)
+    assert sink.batch_linger_s == 0.0  # flush overdue: deliver now
+    sink.tick()  # flushes
+    assert sink.batch_linger_s == 0.5
+    sink.stop()
+    assert sink.batch_linger_s == 0.0
+    fast = McapSink(tmp_path / "x", "car1", "s", clock=ft.clock(speedup=4.0),
+                    flush_interval_s=1.0)
+    fast.start()
+    assert fast.batch_linger_s == pytest.approx(0.25)  # 1 s of clock time = 0.25 s of host
+    fast.stop()
