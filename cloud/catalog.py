@@ -72,7 +72,7 @@ def _cmd(row: sqlite3.Row) -> QueuedCommand:
 class Catalog:
     """Thread-safe access to the catalog file (one connection, one lock)."""
 
-    def __init__(self, data_dir: Path) -> None:
+    def __init__(self, data_dir: Path, *, durable_commits: bool = False) -> None:
         self.path = Path(data_dir) / CATALOG_NAME
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._lock = threading.Lock()
@@ -80,7 +80,10 @@ class Catalog:
                                    isolation_level=None)
         self._db.row_factory = sqlite3.Row
         self._db.execute("PRAGMA journal_mode=WAL")
-        self._db.execute("PRAGMA synchronous=NORMAL")
+        # NORMAL: a power loss may undo the last commits; the receiver's are re-derived
+        # from the files (lengths) and the car (SEAL again). A queued command is not:
+        # ``cloud send`` commits with FULL (the WAL is fsynced before it says "queued").
+        self._db.execute(f"PRAGMA synchronous={'FULL' if durable_commits else 'NORMAL'}")
         with self._lock:
             self._db.executescript(_SCHEMA)
 
@@ -123,7 +126,9 @@ class Catalog:
             self._db.execute(
                 "INSERT INTO segments (vehicle, segment, session, length, offered, "
                 "last_seen_ns) VALUES (?, ?, ?, ?, ?, ?) ON CONFLICT(vehicle, segment) DO "
-                "UPDATE SET length = excluded.length, last_seen_ns = excluded.last_seen_ns, "
+                "UPDATE SET complete = CASE WHEN excluded.length = length THEN complete "
+                "ELSE 0 END, "  # a copy that lost bytes (power loss) is complete no more
+                "length = excluded.length, last_seen_ns = excluded.last_seen_ns, "
                 "offered = MAX(offered, excluded.offered)",
                 (vehicle, segment, session, length, offered or 0, now))
 
@@ -137,6 +142,12 @@ class Catalog:
         """Keys of ``vehicle`` sealed and verified in the cloud."""
         return {r["segment"] for r in self._exec(
             "SELECT segment FROM segments WHERE vehicle = ? AND complete = 1", (vehicle,))}
+
+    def complete_lengths(self, vehicle: str) -> dict[str, int]:
+        """Sealed-and-verified keys of ``vehicle`` with the length they were verified at."""
+        return {r["segment"]: r["length"] for r in self._exec(
+            "SELECT segment, length FROM segments WHERE vehicle = ? AND complete = 1",
+            (vehicle,))}
 
     def vehicles(self) -> list[dict[str, Any]]:
         """Every vehicle with its online state and totals."""

@@ -3,8 +3,11 @@
 One task per connection. Nothing is accepted before an authenticated HELLO; a new HELLO
 for a vehicle evicts its older connection, which then may not write (a per-vehicle lock
 plus an ``evicted`` flag checked under it). APPENDs are written and fsynced before the
-ACK; SEAL is checked against length and sha256. Queued commands go out on connect and
-again until answered or expired. An optional ``--http`` port serves a small JSON view.
+ACK; SEAL is checked against length and sha256. With a protocol-2 car the APPENDs come
+through one zstd stream per connection (inflated within ``max_frame``) and MCAP chunks
+as their content (APPEND_CODED, re-created exactly or refused with ERROR ``coding``).
+Queued commands go out on connect and again until answered or expired. An optional
+``--http`` port serves a small JSON view.
 """
 
 from __future__ import annotations
@@ -23,6 +26,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import zstandard
+
 from cloud.catalog import Catalog
 from cloud.storage import LimitError, OffsetError, VehicleStore
 from gateway.errors import ConfigError, ProtocolError
@@ -30,6 +35,8 @@ from gateway.uplink import protocol as p
 from gateway.uplink.stream import is_loopback, read_frame
 
 log = logging.getLogger(__name__)
+
+CATALOG_LAG_S = 1.0  # the catalog notes stored lengths at most this often per connection
 
 
 def load_tokens(path: Path) -> dict[str, str]:
@@ -75,6 +82,7 @@ class ReceiverConfig:
     http_host: str | None = None
     http_port: int = 0
     server_name: str = "sungate-cloud"
+    compression: bool = True  # accept the zstd stream and APPEND_CODED (protocol 2)
 
 
 @dataclass
@@ -88,6 +96,10 @@ class _Conn:
     evicted: bool = False
     sent_commands: dict[str, float] = field(default_factory=dict)
     appended_bytes: int = 0
+    recompressor: Any = None  # for APPEND_CODED; used under the vehicle lock only
+    # the catalog's lengths lag the files (the truth) by at most CATALOG_LAG_S
+    catalog_due: dict[str, int] = field(default_factory=dict)  # key -> length not yet noted
+    catalog_t: float = 0.0
 
 
 class Receiver:
@@ -104,6 +116,8 @@ class Receiver:
         self._http: asyncio.Server | None = None
         self._tasks: set[asyncio.Task[Any]] = set()
         self.rejections: list[str] = []  # logged reasons, for health and tests
+        self.wire_bytes_in = 0  # frames received from cars, as on the wire
+        self.data_bytes_in = 0  # segment bytes carried by their APPENDs
 
     # -- life cycle -----------------------------------------------------------------
 
@@ -188,7 +202,11 @@ class Receiver:
 
     async def _read(self, reader: asyncio.StreamReader, dec: p.FrameDecoder,
                     timeout_s: float) -> p.Message:
-        return await read_frame(reader, dec, timeout_s)
+        before = dec.wire_bytes
+        try:
+            return await read_frame(reader, dec, timeout_s)
+        finally:
+            self.wire_bytes_in += dec.wire_bytes - before
 
     def _reject(self, writer: asyncio.StreamWriter, peer: str, code: str, reason: str,
                 segment: str | None = None) -> None:
@@ -252,7 +270,7 @@ class Receiver:
                 self._reject(writer, peer, "auth", why)
                 return
             conn = _Conn(hello.vehicle, peer, writer, hello.max_frame)
-            await self._admit(conn, hello)
+            await self._admit(conn, hello, dec)
             helpers = [asyncio.create_task(self._pinger(conn)),
                        asyncio.create_task(self._commander(conn))]
             await self._serve(conn, reader, dec)
@@ -264,6 +282,10 @@ class Receiver:
         finally:
             for h in helpers:
                 h.cancel()
+            dec.close()  # its zstd contexts go now
+            if conn is not None and conn.catalog_due:
+                with contextlib.suppress(Exception):
+                    self._note_lengths(conn)
             if conn is not None and self._live.get(conn.vehicle) is conn:
                 del self._live[conn.vehicle]
                 with contextlib.suppress(Exception):
@@ -273,7 +295,7 @@ class Receiver:
                 await asyncio.wait_for(writer.wait_closed(), 2)
             self._tasks.discard(task)
 
-    async def _admit(self, conn: _Conn, hello: p.Hello) -> None:
+    async def _admit(self, conn: _Conn, hello: p.Hello, dec: p.FrameDecoder) -> None:
         """Evict an older connection of the vehicle; answer WELCOME; send the commands."""
         vehicle = conn.vehicle
         old = self._live.get(vehicle)
@@ -287,24 +309,33 @@ class Receiver:
             old.writer.close()
         store = self._store(vehicle)
         async with self._lock(vehicle):  # an evicted connection's write finishes first
-            complete = self.catalog.complete_segments(vehicle)
-            lengths = {o.segment: store.length(o.segment) for o in hello.segments}
+            complete = self.catalog.complete_lengths(vehicle)
+            # synced lengths; a key met first after a restart is fsynced (a thread)
+            lengths = await asyncio.to_thread(
+                lambda: {o.segment: store.length(o.segment) for o in hello.segments})
         self.catalog.vehicle_seen(vehicle, online=True, peer=conn.peer,
                                   software=hello.software, boot_id=hello.boot_id)
         for o in hello.segments:
             self.catalog.segment_update(vehicle, o.segment, lengths[o.segment],
                                         offered=o.durable)
+        zstd = self.cfg.compression and p.COMPRESSION_ZSTD in hello.compression
         welcome = p.Welcome(self.cfg.server_name, self.cfg.max_frame, self.cfg.heartbeat_s,
                             {k: v for k, v in lengths.items() if v},
-                            tuple(sorted(k for k in lengths if k in complete)),
-                            self.cfg.prompt)
+                            # complete only when the copy really has the sealed length
+                            tuple(sorted(k for k, n in lengths.items()
+                                         if n and complete.get(k) == n)),
+                            self.cfg.prompt, p.COMPRESSION_ZSTD if zstd else "",
+                            zstd and hello.recode == p.RECODE_RECIPE)
+        if zstd:
+            dec.enable_decompression()  # the car's next frame may be compressed
         await self._send(conn, welcome)
         log.info("vehicle %s connected from %s (%d segments offered)", vehicle, conn.peer,
                  len(hello.segments))
 
     async def _send(self, conn: _Conn, msg: p.Message) -> None:
         conn.writer.write(p.encode(msg, max_frame=conn.peer_max_frame))
-        await asyncio.wait_for(conn.writer.drain(), 3 * self.cfg.heartbeat_s)
+        async with asyncio.timeout(3 * self.cfg.heartbeat_s):  # (wait_for swallows cancels)
+            await conn.writer.drain()
 
     async def _serve(self, conn: _Conn, reader: asyncio.StreamReader,
                      dec: p.FrameDecoder) -> None:
@@ -318,10 +349,10 @@ class Receiver:
                              f"vehicle {conn.vehicle}: nothing received for {idle_s:g} s")
                 return
             except ProtocolError as exc:
-                self._reject(conn.writer, conn.peer, "protocol", f"vehicle {conn.vehicle}: "
-                             f"{exc}")
+                code = "limit" if isinstance(exc, p.FrameLimitError) else "protocol"
+                self._reject(conn.writer, conn.peer, code, f"vehicle {conn.vehicle}: {exc}")
                 return
-            if isinstance(msg, p.Append):
+            if isinstance(msg, (p.Append, p.AppendCoded)):
                 if not await self._append(conn, store, msg):
                     return
             elif isinstance(msg, p.Seal):
@@ -343,14 +374,22 @@ class Receiver:
                              f"unexpected {type(msg).__name__} after the handshake")
                 return
 
-    async def _append(self, conn: _Conn, store: VehicleStore, msg: p.Append) -> bool:
+    async def _append(self, conn: _Conn, store: VehicleStore,
+                      msg: p.Append | p.AppendCoded) -> bool:
         """Store, fsync, then ACK; False when the connection must close."""
         async with self._lock(conn.vehicle):
             if conn.evicted:
                 return False
             try:
-                durable, written = await asyncio.to_thread(store.append, msg.segment,
-                                                           msg.offset, msg.data)
+                durable, written, carried = await asyncio.to_thread(self._store_append,
+                                                                    conn, store, msg)
+                self.data_bytes_in += carried
+            except p.CodingError as exc:
+                self._reject(conn.writer, conn.peer, "coding", str(exc), msg.segment)
+                return False
+            except p.FrameLimitError as exc:
+                self._reject(conn.writer, conn.peer, "limit", str(exc))
+                return False
             except OffsetError as exc:
                 self._reject(conn.writer, conn.peer, "offset", str(exc), msg.segment)
                 return False
@@ -363,9 +402,28 @@ class Receiver:
                 return False
             if written:
                 conn.appended_bytes += written
-                self.catalog.segment_update(conn.vehicle, msg.segment, durable)
+                conn.catalog_due[msg.segment] = durable
+                if time.monotonic() - conn.catalog_t >= CATALOG_LAG_S:
+                    self._note_lengths(conn)
         await self._send(conn, p.Ack(msg.segment, durable))
         return True
+
+    def _note_lengths(self, conn: _Conn) -> None:
+        """Write the lengths stored since the last note to the catalog (one per key)."""
+        for key, n in conn.catalog_due.items():
+            self.catalog.segment_update(conn.vehicle, key, n)
+        conn.catalog_due.clear()
+        conn.catalog_t = time.monotonic()
+
+    def _store_append(self, conn: _Conn, store: VehicleStore,
+                      msg: p.Append | p.AppendCoded) -> tuple[int, int, int]:
+        """(durable, written, bytes carried) after re-creating a coded APPEND's data (a
+        worker thread, under the vehicle lock)."""
+        if isinstance(msg, p.AppendCoded):
+            if conn.recompressor is None:
+                conn.recompressor = zstandard.ZstdCompressor(level=p.RECODE_LEVEL)
+            msg = msg.expand(self.cfg.max_frame, conn.recompressor)
+        return (*store.append(msg.segment, msg.offset, msg.data), len(msg.data))
 
     async def _seal(self, conn: _Conn, store: VehicleStore, msg: p.Seal) -> None:
         async with self._lock(conn.vehicle):
@@ -373,6 +431,7 @@ class Receiver:
                 return
             why = await asyncio.to_thread(store.verify, msg.segment, msg.length, msg.sha256)
             if not why:
+                conn.catalog_due.pop(msg.segment, None)
                 self.catalog.segment_complete(conn.vehicle, msg.segment, msg.length,
                                               msg.sha256)
         if why:

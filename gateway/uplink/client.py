@@ -6,12 +6,16 @@ the logger's durable length (never further) within a window of unacked bytes, li
 segment first and the backlog oldest first, SEAL once a sealed segment is fully acked,
 and ``mark_confirmed`` on ``SEALED ok``. Heartbeats both ways, TCP keepalive and
 ``TCP_USER_TIMEOUT`` detect a dead link; reconnects use capped exponential backoff.
+With a protocol-2 cloud the APPENDs go through one zstd stream per connection, MCAP
+chunks as their content (APPEND_CODED, :mod:`gateway.uplink.coding`).
 """
 
 from __future__ import annotations
 
 import asyncio
+import base64
 import contextlib
+import hashlib
 import json
 import logging
 import os
@@ -25,12 +29,13 @@ from pathlib import Path
 from typing import Any
 
 from drivers.backoff import Backoff
-from gateway.errors import ConfigError, ProtocolError
+from gateway.errors import ConfigError, ProtocolError, SungateError
 from gateway.log_repair import is_sealed
 from gateway.mcap_log import SegmentState, file_sha256, software_version
 from gateway.record import Record
 from gateway.retention import list_segments, mark_confirmed
 from gateway.uplink import protocol as p
+from gateway.uplink.coding import McapCoder
 from gateway.uplink.stream import is_loopback
 from gateway.uplink.stream import read_frame as _read
 
@@ -59,6 +64,11 @@ class UplinkSettings:
     backoff_initial_s: float = 0.5
     backoff_cap_s: float = 30.0
     max_frame: int = p.DEFAULT_MAX_FRAME
+    compression: str = "zstd"  # offered in HELLO: "zstd" or "none"
+    compression_level: int = p.DEFAULT_LEVEL  # zstd level of the live stream (1..19)
+    bulk_level: int = p.DEFAULT_BULK_LEVEL  # zstd level of the catch-up stream
+    bulk_threshold_bytes: int = 1 << 20  # this far behind (all segments): the bulk stream
+    recode: bool = True  # send zstd MCAP chunks as their content (APPEND_CODED)
 
     def ssl_context(self) -> ssl.SSLContext | None:
         """The client TLS context (pinned CA, host name checked), or None for plaintext."""
@@ -118,6 +128,10 @@ class UplinkClient:
     live_session: str | None = None
     publish: Callable[[Record], None] | None = None
     on_set_config: Callable[[str, Any], dict[str, Any]] | None = None
+    # The twin: a pushed model file's bytes to hot-swap, and a reload of the configured
+    # one; each returns what it swapped in, or raises ValueError saying why not.
+    on_twin_model: Callable[[bytes], dict[str, Any]] | None = None
+    on_reload_twin: Callable[[], dict[str, Any]] | None = None
     now_ns: Callable[[], int] = time.time_ns
     boot_id: str = ""
     _segs: dict[str, _Seg] = field(default_factory=dict)
@@ -140,6 +154,11 @@ class UplinkClient:
     _unsealed_warned: set[str] = field(default_factory=set)
     _allowance: float = 0.0
     _refill_t: float = 0.0
+    _coder: McapCoder = field(default_factory=McapCoder)
+    _recode_refused: bool = False  # the cloud could not re-create a coded piece
+    _compression: str = ""  # of the current connection
+    _wire_bytes: int = 0  # APPEND frames as sent (after compression)
+    _data_bytes: int = 0  # segment bytes those frames carried
 
     def __post_init__(self) -> None:
         p.check_id(self.vehicle_id, "vehicle id")
@@ -230,7 +249,8 @@ class UplinkClient:
                 backoff.reset()
             delay = backoff.next_delay()
             with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(self._until_stopping(), delay)
+                async with asyncio.timeout(delay):
+                    await self._until_stopping()
 
     async def _until_stopping(self) -> None:
         assert self._wake is not None
@@ -242,10 +262,12 @@ class UplinkClient:
         s = self.settings
         ctx = s.ssl_context()
         await asyncio.to_thread(self._rescan)  # hashing a backlog is slow: before connecting
-        reader, writer = await asyncio.wait_for(asyncio.open_connection(
-            s.host, s.port, ssl=ctx, server_hostname=(s.server_hostname or s.host) if ctx
-            else None, ssl_handshake_timeout=s.connect_timeout_s if ctx else None),
-            s.connect_timeout_s)
+        async with asyncio.timeout(s.connect_timeout_s):
+            reader, writer = await asyncio.open_connection(
+                s.host, s.port, ssl=ctx, server_hostname=(s.server_hostname or s.host) if ctx
+                else None, ssl_handshake_timeout=s.connect_timeout_s if ctx else None)
+        enc: p.FrameEncoder | None = None
+        dec = p.FrameDecoder(s.max_frame)
         try:
             _tune_socket(writer.get_extra_info("socket"), s.heartbeat_s)
             for st in self.live_states():
@@ -255,11 +277,13 @@ class UplinkClient:
             offers = tuple(p.SegmentOffer(g.key, g.durable, g.sealed, g.sha256 if g.sealed
                                           else None)
                            for g in self._order()[:MAX_OFFERS])
+            compression = (p.COMPRESSION_ZSTD,) if s.compression == p.COMPRESSION_ZSTD \
+                else ()
+            recode = p.RECODE_RECIPE if s.recode and not self._recode_refused else ""
             writer.write(p.encode(p.Hello(self.vehicle_id, s.token, self.boot_id,
                                           f"sungate {software_version()}", s.max_frame,
-                                          offers)))
+                                          offers, compression, recode)))
             await writer.drain()
-            dec = p.FrameDecoder(s.max_frame)
             welcome = await _read(reader, dec, s.connect_timeout_s)
             if isinstance(welcome, p.Error):
                 raise ProtocolError(f"cloud refused the connection: {welcome.code}: "
@@ -267,6 +291,10 @@ class UplinkClient:
             if not isinstance(welcome, p.Welcome):
                 raise ProtocolError(f"expected WELCOME, got {type(welcome).__name__}")
             self._welcome(welcome)
+            zstd = welcome.compression == p.COMPRESSION_ZSTD and bool(compression)
+            enc = p.FrameEncoder(s.compression_level if zstd else None, s.bulk_level)
+            coded = zstd and welcome.recode and bool(recode)
+            self._compression = ("zstd+recode" if coded else "zstd") if zstd else ""
             self._connected = True
             self._connections += 1
             self._last_error = ""
@@ -275,26 +303,30 @@ class UplinkClient:
             out_max = min(welcome.max_frame, s.max_frame)
             log.info("uplink connected to %s:%d (%s)%s", s.host, s.port, welcome.server,
                      f"; prompt: {welcome.prompt}" if welcome.prompt else "")
-            tasks = [asyncio.create_task(self._receive(reader, writer, dec, heartbeat,
+            tasks = [asyncio.create_task(self._receive(reader, writer, enc, dec, heartbeat,
                                                        healthy)),
-                     asyncio.create_task(self._ship(writer, out_max)),
-                     asyncio.create_task(self._heartbeat(writer, heartbeat))]
+                     asyncio.create_task(self._ship(writer, enc, out_max, coded)),
+                     asyncio.create_task(self._heartbeat(writer, enc, heartbeat))]
             t0 = time.monotonic()
             try:
                 done, _ = await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
             finally:
                 if time.monotonic() - t0 > 2 * heartbeat:  # a long, quiet link was healthy too
                     healthy[0] = True
-                for t in tasks:
-                    t.cancel()
-                await asyncio.gather(*tasks, return_exceptions=True)
-            for t in done:
-                if not t.cancelled() and t.exception() is not None:
-                    raise t.exception()  # type: ignore[misc]
+                await _cancel_all(tasks, writer)
+            errors = [t.exception() for t in done if not t.cancelled()]
+            tasks.clear()  # no cycle (exception -> frame -> tasks) keeps enc alive
+            for exc in errors:
+                if exc is not None:
+                    raise exc
         finally:
+            if enc is not None:
+                enc.close()  # its zstd contexts go now, not at the next full GC
+            dec.close()
             writer.close()
             with contextlib.suppress(Exception):
-                await asyncio.wait_for(writer.wait_closed(), 1)
+                async with asyncio.timeout(1):
+                    await writer.wait_closed()
 
     # -- segments ----------------------------------------------------------------------
 
@@ -347,6 +379,7 @@ class UplinkClient:
             log.error("uplink: cannot mark %s confirmed: %s", g.path, exc)
             return
         g.confirmed = True
+        self._coder.forget(g.key)
         log.info("uplink: %s confirmed by the cloud (%d B)", g.key, g.durable)
 
     def _order(self) -> list[_Seg]:
@@ -357,8 +390,11 @@ class UplinkClient:
     def _inflight(self) -> int:
         return sum(g.sent - g.acked for g in self._segs.values() if g.sent > g.acked)
 
-    async def _ship(self, writer: asyncio.StreamWriter, max_frame: int) -> None:
+    async def _ship(self, writer: asyncio.StreamWriter, enc: p.FrameEncoder,
+                    max_frame: int, coded: bool) -> None:
         assert self._wake is not None
+        # a compressed payload must fit the frame whatever the data (ZSTD_compressBound)
+        budget = p.compressed_budget(max_frame) if enc.compressing else max_frame
         last_scan = time.monotonic()
         while True:
             for st in self.live_states():
@@ -367,8 +403,11 @@ class UplinkClient:
                 last_scan = time.monotonic()
                 self._rescan()
             window = self.settings.window_bytes
-            for g in self._order():
-                cap = p.append_capacity(g.key, max_frame)
+            order = self._order()
+            behind = sum(max(0, g.durable - g.sent) for g in order)  # unsent, all segments
+            for g in order:
+                cap = McapCoder.literal_capacity(g.key, budget) if coded else \
+                    p.append_capacity(g.key, budget)
                 while g.sent < g.durable and (room := window - self._inflight()) > 0:
                     n = min(cap, g.durable - g.sent, room)
                     n = await self._throttle(n)
@@ -378,17 +417,33 @@ class UplinkClient:
                                       f"durable length {g.durable} B")
                         log.error("uplink: %s", g.conflict)
                         break
-                    writer.write(p.encode(p.Append(g.key, g.sent, data), max_frame=max_frame))
+                    msg: p.Message
+                    if coded:
+                        path = g.path
+                        pieces, n = self._coder.pieces(
+                            g.key, g.sent, data, lambda o, k, f=path: _pread(f, o, k), budget)
+                        msg = p.AppendCoded(g.key, g.sent, pieces)
+                    else:
+                        msg = p.Append(g.key, g.sent, data)
+                    # far behind (catching up): the fast stream, so the compressor is
+                    # not the bottleneck; else the live stream's better ratio
+                    bulk = behind > self.settings.bulk_threshold_bytes
+                    behind -= n
+                    frame = enc.encode(msg, max_frame=max_frame, compress=True, bulk=bulk)
+                    self._wire_bytes += len(frame)
+                    self._data_bytes += n
+                    writer.write(frame)
                     g.sent += n
                     await writer.drain()
                 if g.sealed and not g.seal_sent and g.acked == g.durable and g.sha256:
-                    writer.write(p.encode(p.Seal(g.key, g.durable, g.sha256)))
+                    writer.write(enc.encode(p.Seal(g.key, g.durable, g.sha256)))
                     g.seal_sent = True
                     await writer.drain()
             self._publish_status()  # before drained is set: drain() callers read status
             self._check_drained()
             with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(self._wake.wait(), 0.5)
+                async with asyncio.timeout(0.5):  # not wait_for: see _cancel_all
+                    await self._wake.wait()
             self._wake.clear()
 
     async def _throttle(self, n: int) -> int:
@@ -418,7 +473,8 @@ class UplinkClient:
     # -- incoming ----------------------------------------------------------------------
 
     async def _receive(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter,
-                       dec: p.FrameDecoder, heartbeat_s: float, healthy: list[bool]) -> None:
+                       enc: p.FrameEncoder, dec: p.FrameDecoder, heartbeat_s: float,
+                       healthy: list[bool]) -> None:
         assert self._wake is not None
         while True:
             try:
@@ -443,13 +499,13 @@ class UplinkClient:
                     log.error("uplink: %s", g.conflict)
                 self._wake.set()
             elif isinstance(msg, p.Ping):
-                writer.write(p.encode(p.Pong(msg.t_ns, self.now_ns())))
+                writer.write(enc.encode(p.Pong(msg.t_ns, self.now_ns())))
             elif isinstance(msg, p.Pong):
                 self._rtt_ms = max(0.0, (self.now_ns() - msg.echo_t_ns) / 1e6)
             elif isinstance(msg, p.Command):
                 result = self._command(msg)
                 self._publish_status()
-                writer.write(p.encode(result))
+                writer.write(enc.encode(result))
                 await writer.drain()
             elif isinstance(msg, p.Error):
                 g = self._segs.get(msg.segment) if msg.segment else None
@@ -458,14 +514,18 @@ class UplinkClient:
                     if g.offset_errors >= 3:
                         g.conflict = f"cloud keeps refusing {g.key}: {msg.reason}"
                         log.error("uplink: %s; not shipping it any more", g.conflict)
+                if msg.code == "coding":  # its zstd differs: plain compressed APPENDs
+                    self._recode_refused = True
                 raise ProtocolError(f"cloud closed the connection: {msg.code}: {msg.reason}")
             else:
                 raise ProtocolError(f"unexpected {type(msg).__name__} from the cloud")
 
-    async def _heartbeat(self, writer: asyncio.StreamWriter, heartbeat_s: float) -> None:
+    async def _heartbeat(self, writer: asyncio.StreamWriter, enc: p.FrameEncoder,
+                         heartbeat_s: float) -> None:
         while True:
-            writer.write(p.encode(p.Ping(self.now_ns())))
-            await asyncio.wait_for(writer.drain(), 3 * heartbeat_s)
+            writer.write(enc.encode(p.Ping(self.now_ns())))
+            async with asyncio.timeout(3 * heartbeat_s):
+                await writer.drain()
             await asyncio.sleep(heartbeat_s)
 
     # -- commands ----------------------------------------------------------------------
@@ -536,8 +596,33 @@ class UplinkClient:
                 return False, {"error": "set_config needs a string 'key'"}
             return True, self._set_config(key, value)
         if cmd.kind == "reload_twin":
-            return False, {"error": "not available: this gateway runs no twin model yet"}
+            if self.on_reload_twin is None:
+                return False, {"error": "this gateway runs no twin"}
+            try:
+                return True, self.on_reload_twin()
+            except (OSError, ValueError, SungateError) as exc:
+                return False, {"error": f"twin model not reloaded: {exc}"}
+        if cmd.kind == "twin-model":
+            return self._twin_model(args)
         return False, {"error": f"unknown command kind {cmd.kind!r}"}
+
+    def _twin_model(self, args: Mapping[str, Any]) -> tuple[bool, dict[str, Any]]:
+        """A model file pushed from the cloud: checked against its sha256, then swapped."""
+        if self.on_twin_model is None:
+            return False, {"error": "this gateway runs no twin"}
+        encoded, digest = args.get("model_b64"), args.get("sha256")
+        if not isinstance(encoded, str) or not isinstance(digest, str):
+            return False, {"error": "twin-model needs 'model_b64' and 'sha256' strings"}
+        try:
+            data = base64.b64decode(encoded, validate=True)
+        except ValueError as exc:
+            return False, {"error": f"model_b64 is not base64: {exc}"}
+        if hashlib.sha256(data).hexdigest() != digest.lower():
+            return False, {"error": "the model's sha256 does not match; not swapped"}
+        try:
+            return True, self.on_twin_model(data)
+        except (ValueError, SungateError) as exc:
+            return False, {"error": f"not a usable twin model: {exc}"}
 
     def _set_config(self, key: str, value: Any) -> dict[str, Any]:
         self._config_changes[key] = value
@@ -567,9 +652,35 @@ class UplinkClient:
               "segments_pending": len(pending),
               "conflicts": [g.conflict for g in segs if g.conflict],
               "rtt_ms": self._rtt_ms, "prompt": self._prompt,
+              "compression": self._compression, "wire_bytes": self._wire_bytes,
+              "data_bytes": self._data_bytes,
               "config_changes": dict(self._config_changes), "last_error": self._last_error}
         with self._status_lock:
             self._status = st
+
+
+async def _cancel_all(tasks: list[asyncio.Task[Any]], writer: asyncio.StreamWriter) -> None:
+    """End a connection's tasks for sure.
+
+    CPython 3.11's ``asyncio.wait_for`` swallows a cancellation that arrives just as the
+    awaited future completes (the heartbeat's ``drain`` finishing in the same loop turn
+    as the dead-peer deadline, which is exactly 3 heartbeats): the task then runs on, and
+    a plain ``gather`` after ``cancel`` waits for it forever, the client "connected"
+    behind a dead link. So the transport is aborted (every further read/write fails) and
+    the cancel is repeated until every task is done.
+    """
+    pending = {t for t in tasks if not t.done()}
+    if pending:
+        writer.transport.abort()
+    while pending:
+        for t in pending:
+            t.cancel()
+        _, pending = await asyncio.wait(pending, timeout=0.5)
+        if pending:
+            log.warning("uplink: %d task(s) survived a cancel; cancelling again", len(pending))
+    for t in tasks:  # retrieved here: an unretrieved one is logged from the GC, anywhere
+        if not t.cancelled():
+            t.exception()
 
 
 def _pread(path: Path, offset: int, n: int) -> bytes:

@@ -36,4 +36,5 @@ async def read_frame(reader: asyncio.StreamReader, dec: p.FrameDecoder,
             raise dec.error
         return msgs[0]
 
-    return await asyncio.wait_for(frame(), timeout_s)
+    async with asyncio.timeout(timeout_s):  # not wait_for: it can swallow a cancel (3.11)
+        return await frame()

@@ -261,9 +261,6 @@ def test_fault_proxy_soak(receiver, clients, car_dir, cloud_dir, seed):
                   seed=seed, segments=5, pieces=6)
 
 
-# Failed once in a full `make test` run (client stayed "connected" 15 s through a stalled
-# proxy) and never alone in 8+ runs; rerun while the cause is found (see the closing note).
-@pytest.mark.flaky(reruns=2)
 def test_black_hole_is_detected_by_heartbeats(receiver, clients, car_dir, cloud_dir):
     """A link that silently holds every byte is declared dead after ~3 heartbeats."""
     proxy = FaultProxy(receiver.port, seed=9).start()
@@ -274,7 +271,9 @@ def test_black_hole_is_detected_by_heartbeats(receiver, clients, car_dir, cloud_
         proxy.faults.stalled = True
         seg = log.new_segment()
         log.grow(seg, 10_000)
-        assert wait_for(lambda: not client.status()["connected"], 15)
+        t0 = time.monotonic()
+        assert wait_for(lambda: not client.status()["connected"], 15), \
+            (client.status(), proxy.connections, time.monotonic() - t0)
         assert "dead link" in client.status()["last_error"] or client.status()["last_error"]
         proxy.faults.stalled = False
         proxy.reset_all()
@@ -389,3 +388,156 @@ def test_segments_left_out_of_hello_resume_by_cumulative_ack(receiver, clients, 
     second = clients.start(receiver.port, car_dir, log)
     assert second.drain(20)
     assert sha(cloud) == sha(seg)
+
+
+
+class _McapCar:
+    """A real zstd McapSink on a fake clock: each :meth:`second` logs 1 s and flushes."""
+
+    def __init__(self, car_dir, seed: int = 1) -> None:
+        from gateway.mcap_log import McapSink
+        from tests.cloud.conftest import SESSION
+        from tests.fake_time import FakeTime
+
+        self.ft = FakeTime()
+        self.rng = random.Random(seed)
+        self.client = None
+        self.sink = McapSink(car_dir, VEHICLE, SESSION, clock=self.ft.clock(),
+                             flush_interval_s=1.0, on_durable=self._durable)
+        self.sink.start()
+
+    def _durable(self, state) -> None:
+        if self.client is not None:
+            self.client.notify(state)
+
+    def second(self) -> None:
+        from gateway.record import Record
+
+        for i in range(200):
+            self.sink.handle(Record("/daq/volts", self.ft.time_ns() + i, {
+                "first_index": i, "rate_hz": 200.0, "channels": list(range(16)),
+                "volts": [[round(self.rng.gauss(2.5, 0.01), 5) for _ in range(16)]]}))
+        self.ft.advance(1.0)
+        self.sink.tick()
+
+
+def _ship_mcap(clients, port, car_dir, seconds=6, **kw):
+    from tests.cloud.conftest import SESSION
+
+    car = _McapCar(car_dir)
+    client = clients.start(port, car_dir, None, live_session=SESSION, **kw)
+    client.live_states = car.sink.segment_states
+    car.client = client
+    for _ in range(seconds):
+        car.second()
+        time.sleep(0.1)
+    car.sink.stop()
+    assert client.drain(20), client.status()
+    return client
+
+
+def test_compressed_recoded_mcap_ships_identical_with_fewer_bytes(receiver, clients,
+                                                                   car_dir, cloud_dir):
+    client = _ship_mcap(clients, receiver.port, car_dir)
+    assert assert_identical(car_dir, cloud_dir) == 1
+    st = client.status()
+    assert st["compression"] == "zstd+recode"
+    assert st["wire_bytes"] < 0.8 * st["data_bytes"], st  # noisy floats: high entropy
+    assert receiver.receiver.wire_bytes_in < receiver.receiver.data_bytes_in
+
+
+def test_receiver_without_compression_gets_plain_appends(clients, car_dir, cloud_dir):
+    rt = ReceiverThread(receiver_config(cloud_dir, compression=False)).start()
+    try:
+        client = _ship_mcap(clients, rt.port, car_dir, seconds=3)
+        assert client.status()["compression"] == ""
+        assert client.status()["wire_bytes"] > client.status()["data_bytes"]
+        assert assert_identical(car_dir, cloud_dir) == 1
+    finally:
+        rt.stop()
+
+
+def test_a_chunk_the_cloud_cannot_recreate_falls_back_to_plain_zstd(receiver, clients,
+                                                                     car_dir, cloud_dir,
+                                                                     monkeypatch):
+    """ERROR coding (another zstd in the cloud): the car stops recoding, still ships all."""
+    def refuse(self, zc=None):
+        raise p.CodingError("re-compressing gave other bytes: different zstd")
+
+    monkeypatch.setattr(p.Recompress, "expand", refuse)
+    client = _ship_mcap(clients, receiver.port, car_dir, seconds=3)
+    assert client.status()["compression"] == "zstd"
+    assert any("coding" in r for r in receiver.receiver.rejections)
+    assert assert_identical(car_dir, cloud_dir) == 1
+
+
+def test_a_task_that_swallows_its_cancel_cannot_keep_a_dead_link_connected(
+        receiver, clients, car_dir, cloud_dir, monkeypatch):
+    """The black-hole flake: CPython 3.11's wait_for loses a cancel that lands as its
+    future completes (the heartbeat's drain, timed like the 3-heartbeat deadline). The
+    connection's tasks must end anyway, and the client must report the link dead."""
+    import asyncio
+
+    from gateway.uplink import client as client_mod
+
+    async def stubborn_heartbeat(self, writer, enc, heartbeat_s):
+        swallowed = False
+        while True:
+            try:
+                writer.write(enc.encode(p.Ping(self.now_ns())))
+                await writer.drain()
+                await asyncio.sleep(heartbeat_s)
+            except asyncio.CancelledError:
+                if swallowed:
+                    raise
+                swallowed = True  # what wait_for did: the first cancel is lost
+
+    monkeypatch.setattr(client_mod.UplinkClient, "_heartbeat", stubborn_heartbeat)
+    proxy = FaultProxy(receiver.port, seed=9).start()
+    try:
+        log = FakeLog(car_dir, seed=9)
+        client = clients.start(proxy.port, car_dir, log)
+        assert wait_for(lambda: client.status()["connected"], 10)
+        proxy.faults.stalled = True
+        t0 = time.monotonic()
+        assert wait_for(lambda: not client.status()["connected"], 10), client.status()
+        assert time.monotonic() - t0 < 3 * 1.0 + 3  # 3 heartbeats, plus slack
+        assert "dead link" in client.status()["last_error"]
+    finally:
+        proxy.stop()
+
+
+def test_cancel_all_ends_tasks_that_survive_a_cancel():
+    import asyncio
+
+    from gateway.uplink.client import _cancel_all
+
+    class _Transport:
+        aborted = False
+
+        def abort(self):
+            self.aborted = True
+
+    class _Writer:
+        transport = _Transport()
+
+    async def main():
+        lives = [0]
+
+        async def stubborn():
+            while True:
+                try:
+                    await asyncio.sleep(10)
+                except asyncio.CancelledError:
+                    lives[0] += 1
+                    if lives[0] >= 3:
+                        raise
+
+        task = asyncio.create_task(stubborn())
+        await asyncio.sleep(0)
+        w = _Writer()
+        async with asyncio.timeout(5):
+            await _cancel_all([task], w)  # type: ignore[arg-type]
+        return task.cancelled(), lives[0], w.transport.aborted
+
+    assert asyncio.run(main()) == (True, 3, True)
