@@ -45,10 +45,15 @@ def cmd_send(args: argparse.Namespace) -> int:
     """Queue a command; print it as JSON."""
     from cloud import commands
 
-    try:
-        cmd_args = json.loads(args.json) if args.json else {}
-    except ValueError as exc:
-        raise ConfigError(f"command arguments are not JSON: {exc}") from None
+    if args.kind == "twin-model":  # the third argument is the model file
+        if not args.json:
+            raise ConfigError("twin-model: give the model FILE")
+        cmd_args = commands.twin_model_args(Path(args.json))
+    else:
+        try:
+            cmd_args = json.loads(args.json) if args.json else {}
+        except ValueError as exc:
+            raise ConfigError(f"command arguments are not JSON: {exc}") from None
     queued = commands.queue(Path(args.data), args.vehicle, args.kind, cmd_args,
                             args.expires)
     print(json.dumps(queued.to_obj()))
@@ -90,10 +95,13 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
                        description="Queues a command in the receiver's catalog; it is "
                        "delivered now or when the vehicle next connects, and re-sent until "
                        "answered or expired. Kinds: ping, set_config "
-                       '{"key": K, "value": V}, show_prompt {"text": T}, reload_twin.')
+                       '{"key": K, "value": V}, show_prompt {"text": T}, reload_twin (the '
+                       "car re-reads its [twin] model file), twin-model FILE (push a model "
+                       "from 'sungate twin fit'; the car checks it and hot-swaps it).")
     s.add_argument("vehicle", metavar="VEHICLE")
     s.add_argument("kind", metavar="KIND")
-    s.add_argument("json", nargs="?", metavar="JSON", help="arguments (a JSON object)")
+    s.add_argument("json", nargs="?", metavar="JSON|FILE", help="arguments (a JSON object); "
+                   "for twin-model the model file")
     s.add_argument("--data", default=DEFAULT_DATA, metavar="DIR",
                    help=f"the receiver's --data (default {DEFAULT_DATA})")
     s.add_argument("--expires", type=float, metavar="S",

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import base64
+import hashlib
 import os
 import time
 from pathlib import Path
@@ -11,7 +13,10 @@ from cloud.catalog import Catalog, QueuedCommand
 from gateway.errors import ConfigError
 from gateway.uplink.protocol import check_id
 
-KINDS = ("ping", "set_config", "show_prompt", "reload_twin")
+KINDS = ("ping", "set_config", "show_prompt", "reload_twin", "twin-model")
+# A pushed model travels base64 in one command frame (1 MiB by default): keep it well
+# inside so the frame limit, not the model, never decides.
+MAX_MODEL_BYTES = 600 * 1024
 
 
 def new_command_id(now_ns: int | None = None) -> str:
@@ -30,7 +35,28 @@ def validate(kind: str, args: Any) -> dict[str, Any]:
         raise ConfigError('set_config: arguments must be {"key": "section.name", "value": ...}')
     if kind == "show_prompt" and not isinstance(args.get("text"), str):
         raise ConfigError('show_prompt: arguments must be {"text": "..."}')
+    if kind == "twin-model" and not (isinstance(args.get("model_b64"), str)
+                                     and isinstance(args.get("sha256"), str)):
+        raise ConfigError("twin-model: give the model FILE (sungate cloud send VEHICLE "
+                          "twin-model FILE)")
     return args
+
+
+def twin_model_args(path: Path) -> dict[str, Any]:
+    """The arguments of a ``twin-model`` command: the file's bytes (base64), its sha256
+    and name. The gateway checks the hash and the model before it swaps anything."""
+    try:
+        data = Path(path).read_bytes()
+    except OSError as exc:
+        raise ConfigError(f"twin-model {path}: cannot read: {exc.strerror or exc}") from None
+    if not data:
+        raise ConfigError(f"twin-model {path}: the file is empty")
+    if len(data) > MAX_MODEL_BYTES:
+        raise ConfigError(f"twin-model {path}: {len(data)} bytes; at most {MAX_MODEL_BYTES} "
+                          "fit one command (fit with fewer support vectors)")
+    return {"model_b64": base64.b64encode(data).decode("ascii"),
+            "sha256": hashlib.sha256(data).hexdigest(), "name": Path(path).name,
+            "bytes": len(data)}
 
 
 def queue(data_dir: Path, vehicle: str, kind: str, args: Any,
@@ -43,7 +69,7 @@ def queue(data_dir: Path, vehicle: str, kind: str, args: Any,
     args = validate(kind, args)
     now = time.time_ns()
     expires = 0 if not expires_in_s else now + int(expires_in_s * 1e9)
-    catalog = Catalog(data_dir)
+    catalog = Catalog(data_dir, durable_commits=True)
     try:
         return catalog.queue_command(new_command_id(now), vehicle, kind, args, expires)
     finally:

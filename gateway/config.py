@@ -152,6 +152,12 @@ class CanConfig:
     sleep_after_open_s: float = 2.0
     status_poll_s: float = 1.0
     stall_s: float = 2.0
+    # Reception batching (docs/PERFORMANCE.md): after an idle frame the reader waits this
+    # long to handle the next ones together (unset: 20 ms on virtual/socketcan, else 0;
+    # stamps keep the interface's receive time). slcan has no receive time, so its own
+    # batching (rx_batch_s) is off by default: it may stamp frames up to that late.
+    rx_linger_s: float | None = None
+    rx_batch_s: float = 0.0
     poll: CanPollConfig = field(default_factory=CanPollConfig)
     drive: CanDriveConfig = field(default_factory=CanDriveConfig)
     signals: CanSignalsConfig = field(default_factory=CanSignalsConfig)
@@ -265,6 +271,9 @@ class UplinkConfig:
     window_bytes: int = 4 << 20
     rate_bytes_s: float = 0.0  # optional bandwidth cap (0: none)
     drain_timeout_s: float = 30.0
+    compression: str = "zstd"  # transport compression offered in HELLO ("none": off)
+    compression_level: int = 16  # zstd level of the live stream, 1..19
+    recode: bool = True  # send the log's zstd chunks as their content (APPEND_CODED)
 
 
 @dataclass(frozen=True, slots=True)
@@ -312,6 +321,7 @@ class CarConfig:
 _CHOICES: dict[tuple[str, str], tuple[object, ...]] = {
     ("wtgahrs1", "ground_speed_unit"): ("km/h", "m/s"),
     ("logging", "compression"): ("zstd", "lz4", "none"),
+    ("uplink", "compression"): ("zstd", "none"),
     ("can", "controller"): ("wavesculptor22", "mitsuba"),
     ("poll", "mode"): ("none", "rtr", "mitsuba"),
     ("logging", "fsync"): ("every_flush", "interval", "never"),
@@ -403,6 +413,9 @@ def _validate_uplink(u: UplinkConfig, src: str) -> None:
         raise ConfigError(f"{src}: uplink.rate_bytes_s = {u.rate_bytes_s}; must be >= 0")
     if u.drain_timeout_s < 0:
         raise ConfigError(f"{src}: uplink.drain_timeout_s = {u.drain_timeout_s}; must be >= 0")
+    if not 1 <= u.compression_level <= 19:
+        raise ConfigError(f"{src}: uplink.compression_level = {u.compression_level}; "
+                          "must be 1..19")
 
 
 def _validate_can(c: CanConfig, src: str) -> None:
@@ -432,6 +445,9 @@ def _validate_can(c: CanConfig, src: str) -> None:
         if value < 0 or (name in ("poll.rate_hz", "stall_s") and not value > 0):
             raise ConfigError(f"{src}: {key}.{name} = {value}; must be "
                               f"{'> 0' if name in ('poll.rate_hz', 'stall_s') else '>= 0'}")
+    for name, value in (("rx_linger_s", c.rx_linger_s), ("rx_batch_s", c.rx_batch_s)):
+        if value is not None and not 0.0 <= value <= 0.1:
+            raise ConfigError(f"{src}: {key}.{name} = {value}; must be 0 (off) .. 0.1 s")
     if not 0 <= c.poll.request_id <= 0x1FFF_FFFF or not 0 <= c.poll.request_mask <= 0xFF:
         raise ConfigError(f"{src}: {key}.poll.request_id/request_mask out of range "
                           f"(29-bit id, 8-bit mask)")

@@ -248,7 +248,8 @@ class Gateway:
         # Records arrive up to a few tenths of a wall second out of measurement order;
         # on a sped-up mock clock that is seconds of record time.
         return TwinSink(Twin(twin_config(self.config), model), self.bus.publish,
-                        self.clock.now_ns, reorder_s=max(2.0, 0.2 * self.clock.speedup))
+                        self.clock.now_ns, reorder_s=max(2.0, 0.2 * self.clock.speedup),
+                        attach=self.logger.attach if self.logger else None)
 
     def swap_twin_model(self, data: bytes) -> dict[str, Any]:
         """Hot-swap the twin's model from its file bytes (a cloud command); ValueError
@@ -259,6 +260,12 @@ class Gateway:
 
         return self.twin.swap_model(TwinModel.from_bytes(data))
 
+    def reload_twin_model(self) -> dict[str, Any]:
+        """Re-read ``[twin] model`` from disk and hot-swap it (a cloud ``reload_twin``)."""
+        if self.twin is None:
+            raise ValueError("this gateway runs no twin ([twin] enabled = false)")
+        return self.twin.swap_model(self._load_twin_model())
+
     def _build_uplink(self) -> Any:
         """The uplink client of ``[uplink]``, fed by the logger's durable lengths."""
         from gateway.uplink.client import UplinkClient, UplinkSettings
@@ -267,12 +274,14 @@ class Gateway:
         settings = UplinkSettings(u.host, u.port, u.token or None, u.cafile or None, u.tls,
                                   u.server_hostname or None, u.client_cert or None,
                                   u.client_key or None, u.heartbeat_s, u.window_bytes,
-                                  u.rate_bytes_s)
+                                  u.rate_bytes_s, compression=u.compression,
+                                  compression_level=u.compression_level, recode=u.recode)
         logger = self.logger
         return UplinkClient(settings, self.data_dir, str(self.vehicle_id),
                             live_states=logger.segment_states if logger else list,
                             live_session=self.session_id, publish=self.bus.publish,
-                            boot_id=str(self.session_id))
+                            boot_id=str(self.session_id), on_twin_model=self.swap_twin_model,
+                            on_reload_twin=self.reload_twin_model)
 
     def _on_durable(self, state: Any) -> None:
         if self.uplink is not None:

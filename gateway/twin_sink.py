@@ -65,8 +65,10 @@ class TwinSink:
     name = "twin"
 
     def __init__(self, twin: Any, publish: Callable[[Record], None],
-                 now_ns: Callable[[], int], reorder_s: float = 2.0) -> None:
+                 now_ns: Callable[[], int], reorder_s: float = 2.0,
+                 attach: Callable[[str, str, bytes], None] | None = None) -> None:
         self.twin = twin
+        self.attach = attach  # a swapped-in model goes into the log (the next segment)
         self.publish = publish
         self.now_ns = now_ns
         self.reorder_ns = int(reorder_s * 1e9)
@@ -151,6 +153,9 @@ class TwinSink:
         self.twin.swap_model(model)
         self.swaps += 1
         self._announce(model, "swapped")
+        if self.attach is not None:
+            self.attach(f"twin-model-{getattr(model, 'model_id', self.swaps)}.json",
+                        MODEL_MEDIA_TYPE, model_bytes(model))
         log.info("twin: model %s swapped in", getattr(model, "model_id", "?"))
 
     def _announce(self, model: Any, reason: str) -> None:
