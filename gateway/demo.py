@@ -2,7 +2,8 @@
 
 The plant and every device emulator run in a separate ``sungate emulate`` process (ptys,
 slcan over a pty), the gateway reads them through the real drivers, logs, ships the log
-to a cloud receiver on 127.0.0.1 and runs the twin beside the live data. Both processes
+to a cloud receiver (``sungate cloud serve``, a third process) on 127.0.0.1 and runs the
+twin beside the live data. Both processes
 share one clock epoch, so simulated time 0 is the same instant on both sides and the
 gateway sees the whole run. The end is the paper's results table beside ours and the
 summary JSON of CONTRACT.md.
@@ -78,7 +79,6 @@ def plan_from_args(args: Any) -> DemoPlan:
 def run_demo(plan: DemoPlan, out: Any = None) -> tuple[int, dict[str, Any]]:
     """Run the whole stack for ``plan``; print status and the table to ``out``; return
     the exit status and the summary."""
-    from cloud.receiver import ReceiverConfig, ReceiverThread
     from cloud.storage import compare
     from gateway import config
     from gateway.clock import Clock
@@ -93,11 +93,12 @@ def run_demo(plan: DemoPlan, out: Any = None) -> tuple[int, dict[str, Any]]:
     clock = Clock(plan.speedup, epoch=epoch)
     with contextlib.ExitStack() as exits:
         workdir = Path(exits.enter_context(tempfile.TemporaryDirectory(prefix="sungate-demo-")))
-        receiver = ReceiverThread(ReceiverConfig(root / "cloud", heartbeat_s=5.0)).start()
-        exits.callback(receiver.stop)
+        # The cloud receiver in a process of its own, as it would be: it decompresses and
+        # re-creates chunks, and in the gateway's process it would share its GIL.
+        cloud_port = exits.enter_context(_receiver(root / "cloud", workdir))
         emulator = exits.enter_context(_emulator(plan, epoch, workdir))
         cfg = config.with_overrides(config.default(), **_demo_overrides(
-            emulator.ports, receiver.port, plan.speedup))
+            emulator.ports, cloud_port, plan.speedup))
         gw = Gateway(cfg, clock, root / "car")
         gw.start()
         late_s = clock.elapsed_s()
@@ -134,6 +135,10 @@ def _demo_overrides(ports: Mapping[str, str], cloud_port: int, speedup: float
     # (a fraction of a wall second) is multiplied by the speedup on that axis.
     out["devices.can.stall_s"] = max(2.0, STALL_WALL_S * speedup)
     out["devices.daq.stall_s"] = max(1.0, STALL_WALL_S * speedup)
+    # The uplink's live zstd level (16) costs ~1 % of a core for a car's real 23 kB/s;
+    # thirty cars' worth in one process is a third of a core: the fast level instead.
+    if speedup > 5:
+        out["uplink.compression_level"] = 3
     return out
 
 
@@ -170,6 +175,38 @@ class _EmulatorProcess:
             return "\n".join(self.stderr_path.read_text(errors="replace").splitlines()[-lines:])
         except OSError:
             return "(no log)"
+
+
+@contextlib.contextmanager
+def _receiver(data: Path, workdir: Path) -> Iterator[int]:
+    """``sungate cloud serve`` on 127.0.0.1 (a free port) for the run; yields its port."""
+    err = workdir / "cloud.log"
+    cmd = [sys.executable, "-m", "gateway.cli", "cloud", "serve", "--listen", "127.0.0.1:0",
+           "--data", str(data), "--heartbeat", "5"]
+    with open(err, "wb") as err_f:
+        proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+                                stderr=err_f, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    try:
+        assert proc.stdout is not None
+        line = proc.stdout.readline()  # {"listen": "127.0.0.1:PORT", ...} once listening
+        try:
+            port = int(json.loads(line)["listen"].rpartition(":")[2])
+        except (ValueError, KeyError, TypeError) as exc:
+            proc.kill()
+            proc.wait(5.0)
+            tail = err.read_text(errors="replace").splitlines()[-20:]
+            raise DemoError("the cloud receiver did not start:\n" + "\n".join(tail)) from exc
+        yield port
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+            try:
+                proc.wait(15.0)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(5.0)
+        if proc.stdout is not None:
+            proc.stdout.close()
 
 
 @contextlib.contextmanager

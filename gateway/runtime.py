@@ -245,10 +245,11 @@ class Gateway:
         from gateway.twin_sink import TwinSink, twin_config
         from twin_runtime.twin import Twin
 
-        # Records arrive up to a few tenths of a wall second out of measurement order;
-        # on a sped-up mock clock that is seconds of record time.
+        # A stream silent this long (record time) stops holding the others back; on a
+        # sped-up mock clock a busy host's fraction of a second is many seconds of it.
+        stale_s = max(10.0, 1.0 * self.clock.speedup)
         return TwinSink(Twin(twin_config(self.config), model), self.bus.publish,
-                        self.clock.now_ns, reorder_s=max(2.0, 0.2 * self.clock.speedup),
+                        self.clock.now_ns, stale_s=stale_s, max_hold_s=3 * stale_s,
                         attach=self.logger.attach if self.logger else None)
 
     def swap_twin_model(self, data: bytes) -> dict[str, Any]:

@@ -3,10 +3,13 @@ and publishes what it returns (``/twin/state``, ``/twin/energy``, ...) back onto
 so the twin is logged and shipped like any instrument. A new model (pushed from the
 cloud) is swapped in on the sink's own thread, between two records: nothing is dropped.
 
-Records reach the Bus in arrival order, not measurement order (a DAQ block mean is
+Records reach the Bus in arrival order, not measurement order: a DAQ block mean is
 stamped at its window's centre and arrives a block later than the GPS fix of the same
-instant). The twin wants measurement order, as a replay gives it, so the sink holds
-records for ``reorder_s`` of record time and releases them sorted.
+instant, and a busy host delays a whole stream by more. The twin wants measurement
+order, as a replay gives it, so the sink merges its input streams by a watermark: a
+record is released once every stream still delivering has reached its time. A stream
+silent for ``stale_s`` of record time no longer holds the others back, and nothing is
+held longer than ``max_hold_s``.
 """
 
 from __future__ import annotations
@@ -65,17 +68,22 @@ class TwinSink:
     name = "twin"
 
     def __init__(self, twin: Any, publish: Callable[[Record], None],
-                 now_ns: Callable[[], int], reorder_s: float = 2.0,
+                 now_ns: Callable[[], int], stale_s: float = 10.0, max_hold_s: float = 30.0,
                  attach: Callable[[str, str, bytes], None] | None = None) -> None:
         self.twin = twin
         self.attach = attach  # a swapped-in model goes into the log (the next segment)
         self.publish = publish
         self.now_ns = now_ns
-        self.reorder_ns = int(reorder_s * 1e9)
+        self.stale_ns = int(stale_s * 1e9)
+        self.max_hold_ns = int(max_hold_s * 1e9)
         self._heap: list[tuple[int, int, Record]] = []
         self._seq = itertools.count()
-        self._newest_ns: int | None = None
-        self.late = 0  # records older than the reorder window when they came
+        self._newest_ns: int | None = None  # over all streams
+        self._stream_ns: dict[str, int] = {}  # newest time per topic
+        self._released_ns: int | None = None
+        self._first_ns: int | None = None
+        self._inputs = frozenset(getattr(twin, "input_topics", None) or ())
+        self.late = 0  # records older than what the twin had already been given
         self._pending: Any = None
         self._lock = threading.Lock()
         self.records_in = 0
@@ -95,24 +103,38 @@ class TwinSink:
         self._announce(getattr(self.twin, "model", None), "loaded")
 
     def handle(self, record: Record) -> None:
-        """Queue one record in measurement order; step the twin on those now due."""
+        """Queue one record; step the twin on every record all streams have passed."""
         self._apply_pending()
         if record.t_ns is None or record.topic.startswith("/twin/"):
             return
         self.records_in += 1
         t = record.t_ns
+        if self._released_ns is not None and t < self._released_ns:
+            self.late += 1  # still given to the twin, which takes it as it can
+        if self._stream_ns.get(record.topic, t - 1) < t:
+            self._stream_ns[record.topic] = t
         if self._newest_ns is None or t > self._newest_ns:
             self._newest_ns = t
-        elif t < self._newest_ns - self.reorder_ns:
-            self.late += 1
+        if self._first_ns is None:
+            self._first_ns = t
         heapq.heappush(self._heap, (t, next(self._seq), record))
-        self._release(self._newest_ns - self.reorder_ns)
+        self._release(self._watermark())
+
+    def _watermark(self) -> int:
+        """The time every live stream has reached (capped by the longest hold)."""
+        newest, first = self._newest_ns, self._first_ns
+        assert newest is not None and first is not None
+        if newest - first <= self.stale_ns and len(self._stream_ns) < len(self._inputs):
+            return first - 1  # at the start: wait for every input stream to show up
+        live = [t for t in self._stream_ns.values() if t >= newest - self.stale_ns]
+        return max(min(live), newest - self.max_hold_ns)
 
     def _release(self, up_to_ns: int | None) -> None:
         """Step the twin on every held record up to ``up_to_ns`` (None: all of them)."""
         heap = self._heap
         while heap and (up_to_ns is None or heap[0][0] <= up_to_ns):
-            _, _, record = heapq.heappop(heap)
+            t, _, record = heapq.heappop(heap)
+            self._released_ns = t if self._released_ns is None else max(self._released_ns, t)
             self._step(record)
 
     def _step(self, record: Record) -> None:

@@ -155,21 +155,34 @@ def test_a_model_file_round_trips_through_save(tmp_path: Path) -> None:
     assert load_twin_model(tmp_path / "m.json").to_bytes() == m.to_bytes()
 
 
-def test_the_sink_restores_measurement_order_within_its_window() -> None:
+def test_the_sink_merges_its_streams_into_measurement_order() -> None:
     plant = VehiclePlant(load_scenario("paper-track-40kmh"))
     records = list(plant_records(plant, 180.0, seed=4))
-    # Arrival order: every DAQ topic a second late, as block means arrive after the GPS.
+    # Arrival order: the DAQ topics seconds late (a busy host), GPS and IMU on time.
     late = {"/power/bus", "/power/pv", "/env/light", "/env/temperature", "/env/wind"}
-    arrival = sorted(records, key=lambda r: r[1] + (1_000_000_000 if r[0] in late else 0))
+    arrival = sorted(records, key=lambda r: r[1] + (6_000_000_000 if r[0] in late else 0))
     assert arrival != records
     results = []
-    for stream, reorder in ((records, 2.0), (arrival, 2.0), (arrival, 0.0)):
-        sink = TwinSink(Twin(), lambda r: None, lambda: 0, reorder_s=reorder)
+    for stream, hold in ((records, 30.0), (arrival, 30.0), (arrival, 0.0)):
+        sink = TwinSink(Twin(), lambda r: None, lambda: 0, max_hold_s=hold)
         for topic, t_ns, d in stream:
             sink.handle(Record(topic, t_ns, d))
+        assert sink.status()["held"] < len(stream)
         sink.stop()
         results.append((sink.energy(), sink.late))
     (ordered, _), (restored, late_n), (raw, raw_late) = results
     assert late_n == 0 and raw_late > 0
     assert restored == ordered  # the twin saw exactly what a replay shows it
     assert raw != ordered
+
+
+def test_a_stream_that_stops_does_not_hold_the_twin_back() -> None:
+    out: list[Record] = []
+    sink = TwinSink(Twin(), out.append, lambda: 0, stale_s=10.0)
+    plant = VehiclePlant(load_scenario("paper-track-40kmh"))
+    for topic, t_ns, d in plant_records(plant, 120.0, seed=1):
+        if topic == "/env/wind" and t_ns - plant.start_utc_ns > 30e9:
+            continue  # the anemometer dies after 30 s
+        sink.handle(Record(topic, t_ns, d))
+    energy = [r for r in out if r.topic == "/twin/energy"]
+    assert energy and energy[-1].t_ns - plant.start_utc_ns > 100e9  # not stuck at 30 s
