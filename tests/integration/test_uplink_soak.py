@@ -99,6 +99,7 @@ def test_uplink_soak_short(procs, tmp_path):
 
 
 @pytest.mark.soak
+@pytest.mark.timeout(3600 + 900)
 def test_uplink_soak_hour(procs, tmp_path):
     result = _soak(procs, tmp_path, duration_s=3600, reset_every_s=30, sample_every_s=5,
                    warmup_s=600)
