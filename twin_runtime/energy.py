@@ -15,20 +15,33 @@ J_PER_KWH = 3.6e6
 class Integrator:
     """Trapezoid integral of a power sampled at increasing times (J).
 
-    A gap longer than ``max_gap_s`` between two samples is not integrated: nobody knows
-    what the power did there. The time it covers is counted in ``gap_s``, and the twin
-    leaves the same stretch out of its own integral (:meth:`skip`), so measured and
-    predicted energy always cover the same time.
+    A gap between two samples is not integrated: nobody knows what the power did there.
+    A gap is a silence longer than ``gap_factor`` typical sample intervals (a running
+    median-like estimate), at least ``min_gap_s`` and at most ``max_gap_s``. The time it
+    covers is counted in ``gap_s``, and the twin leaves the same stretch out of its own
+    integral (:meth:`skip`), so measured and predicted energy cover the same time.
     """
 
-    __slots__ = ("_p_w", "_t_s", "energy_j", "gap_s", "max_gap_s")
+    __slots__ = ("_dt_s", "_p_w", "_t_s", "energy_j", "gap_factor", "gap_s", "max_gap_s",
+                 "min_gap_s")
 
-    def __init__(self, max_gap_s: float = 3.0) -> None:
+    def __init__(self, max_gap_s: float = 10.0, min_gap_s: float = 0.5,
+                 gap_factor: float = 5.0) -> None:
         self.energy_j = 0.0
         self.gap_s = 0.0
         self._t_s: float | None = None
         self._p_w = 0.0
+        self._dt_s: float | None = None  # typical sample interval
         self.max_gap_s = max_gap_s
+        self.min_gap_s = min(min_gap_s, max_gap_s)
+        self.gap_factor = gap_factor
+
+    @property
+    def gap_threshold_s(self) -> float:
+        """A silence longer than this is a gap."""
+        if self._dt_s is None:
+            return self.max_gap_s
+        return min(self.max_gap_s, max(self.min_gap_s, self.gap_factor * self._dt_s))
 
     def add(self, t_s: float, power_w: float) -> None:
         """Add a sample; the stretch since the last one is integrated unless it is a gap."""
@@ -36,10 +49,13 @@ class Integrator:
             dt = t_s - self._t_s
             if dt <= 0:
                 return
-            if dt > self.max_gap_s:
+            if dt > self.gap_threshold_s:
                 self.gap_s += dt
             else:
                 self.energy_j += 0.5 * (power_w + self._p_w) * dt
+                # a slow running estimate of the sample interval, robust to one outlier
+                self._dt_s = dt if self._dt_s is None else \
+                    self._dt_s + 0.05 * (min(dt, 2 * self._dt_s) - self._dt_s)
         self._t_s = t_s
         self._p_w = power_w
 
@@ -53,7 +69,7 @@ class Integrator:
     def covers(self, t_s: float) -> bool:
         """True when the last sample is recent enough that the stretch up to ``t_s`` is
         integrated once the next sample comes."""
-        return self._t_s is not None and t_s - self._t_s <= self.max_gap_s
+        return self._t_s is not None and t_s - self._t_s <= self.gap_threshold_s
 
     @property
     def kwh(self) -> float:
@@ -118,9 +134,9 @@ class EnergyAccount:
     def __init__(self, warmup_s: float = 300.0, min_kwh: float = 1e-3) -> None:
         # The twin's own samples never gap: what it leaves out it says with skip().
         self.measured_consumed = Integrator()
-        self.twin_consumed = Integrator(max_gap_s=float("inf"))
+        self.twin_consumed = Integrator(max_gap_s=float("inf"), gap_factor=float("inf"))
         self.measured_solar = Integrator()
-        self.twin_solar = Integrator(max_gap_s=float("inf"))
+        self.twin_solar = Integrator(max_gap_s=float("inf"), gap_factor=float("inf"))
         self.warmup_s = warmup_s
         self.min_kwh = min_kwh
         self._t0_s: float | None = None

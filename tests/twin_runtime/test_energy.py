@@ -16,7 +16,7 @@ def test_trapezoid_exact_for_linear_power() -> None:
 
 
 def test_out_of_order_samples_ignored_and_gaps_left_out() -> None:
-    it = Integrator(max_gap_s=5.0)
+    it = Integrator(max_gap_s=5.0, min_gap_s=5.0)
     it.add(0.0, 100.0)
     it.add(1.0, 100.0)
     it.add(0.5, 1e9)  # late sample: ignored
@@ -45,9 +45,24 @@ def test_the_twin_leaves_out_what_the_measurement_did_not_cover() -> None:
         (side.add if acct.measured_consumed.covers(t) else side.skip)(t, 2000.0)
     measured, twin = acct.measured_consumed.energy_j, acct.twin_consumed.energy_j
     assert measured == pytest.approx(2000.0 * 68)  # 0..29 and 61..100
-    # Until the bus sensor's silence exceeds max_gap_s (3 s) the twin cannot know it is a
-    # gap, and its own step closes one second late: at most 4 s of difference per gap.
-    assert measured < twin <= measured + 2000.0 * 4
+    # Until the bus sensor's silence exceeds five sample intervals (5 s at 1 Hz) the twin
+    # cannot know it is a gap, and its own step closes one second late: 6 s at most.
+    assert measured < twin <= measured + 2000.0 * 6
+
+
+def test_the_gap_threshold_follows_the_sample_rate() -> None:
+    fast, slow = Integrator(), Integrator()
+    for k in range(100):
+        fast.add(k / 10, 1.0)  # 10 Hz: a silence over 0.5 s is a gap
+        slow.add(float(k), 1.0)  # 1 Hz: over 5 s
+    assert fast.gap_threshold_s == pytest.approx(0.5)
+    assert slow.gap_threshold_s == pytest.approx(5.0)
+    fast.add(9.9 + 0.4, 1.0)
+    slow.add(99.0 + 4.0, 1.0)
+    assert fast.gap_s == 0.0 and slow.gap_s == 0.0
+    fast.add(10.3 + 0.8, 1.0)
+    slow.add(103.0 + 6.0, 1.0)
+    assert fast.gap_s == pytest.approx(0.8) and slow.gap_s == pytest.approx(6.0)
 
 
 def test_error_pct_null_until_nontrivial() -> None:
