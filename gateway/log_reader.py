@@ -17,7 +17,7 @@ import logging
 import os
 import struct
 import zlib
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, BinaryIO
@@ -244,9 +244,12 @@ def _decompress(chunk: Chunk) -> bytes:
     return data
 
 
-def _parse_chunk(data: bytes, offset: int, defs: _Defs, want_messages: bool) -> list[_Raw]:
-    """Walk the records inside a decompressed chunk; defs are updated in place."""
+def _parse_chunk(data: bytes, offset: int, defs: _Defs, want_messages: bool,
+                 topics: frozenset[str] | None = None) -> list[_Raw]:
+    """Walk the records inside a decompressed chunk; defs are updated in place. With
+    ``topics``, messages of other topics' channels are stepped over unbuilt."""
     out: list[_Raw] = []
+    channels = defs.channels
     pos, n = 0, len(data)
     try:
         while pos < n:
@@ -262,6 +265,11 @@ def _parse_chunk(data: bytes, offset: int, defs: _Defs, want_messages: bool) -> 
                     raise _Corrupt(f"short message record inside the chunk at byte {offset}")
                 if want_messages:
                     cid, seq, log_time, publish_time = _MESSAGE_HEAD.unpack_from(data, start)
+                    if topics is not None:
+                        ch = channels.get(cid)
+                        if ch is not None and ch.topic not in topics:
+                            pos = end
+                            continue
                     payload = data[start + _MESSAGE_HEAD.size:end]
                     out.append(_Raw(cid, seq, log_time, publish_time, payload, offset, len(out)))
             elif opcode == Opcode.SCHEMA:
@@ -282,12 +290,37 @@ def _content(data: bytes, start: int, end: int) -> ReadDataStream:
     return ReadDataStream(_BoundedFile(io.BytesIO(body), len(body), 0))  # type: ignore[arg-type]
 
 
+class _SkippedIndex:
+    """Stands for a MessageIndex record stepped over unparsed (its bytes were read)."""
+
+    __slots__ = ()
+
+
+_SKIPPED_INDEX = _SkippedIndex()
+
+
+class _IndexSkippingReader(StreamReader):
+    """A StreamReader that steps over MessageIndex records unparsed: a pass that reads
+    the messages themselves has no use for them, and mcap parses every entry in Python
+    (a third of the time of reading a log). It still yields a marker, so the scan keeps
+    its byte positions (tears are reported where they are)."""
+
+    def _read_record(self, opcode: int, length: int) -> Any:
+        if opcode == Opcode.MESSAGE_INDEX:
+            self._stream.read(length)
+            return _SKIPPED_INDEX
+        return super()._read_record(opcode, length)
+
+
 class _Scan:
     """One linear pass over a segment file, stopping cleanly at a torn or garbled tail."""
 
-    def __init__(self, path: Path, *, want_messages: bool = True) -> None:
+    def __init__(self, path: Path, *, want_messages: bool = True,
+                 topics: frozenset[str] | None = None, index_records: bool = True) -> None:
         self.path = Path(path)
         self.want_messages = want_messages
+        self.topics = topics
+        self.index_records = index_records  # False: MessageIndex records are skipped
         self.defs = _Defs()
         self.tear: Tear | None = None
         self.footer: Footer | None = None
@@ -313,7 +346,7 @@ class _Scan:
                 return
             raise LogError(f"{self.path}: not an MCAP file (bad magic at byte 0)")
         bounded = _BoundedFile(f, size, len(MAGIC))
-        reader = StreamReader(
+        reader = (StreamReader if self.index_records else _IndexSkippingReader)(
             bounded,  # type: ignore[arg-type]
             skip_magic=True,
             emit_chunks=True,
@@ -343,6 +376,9 @@ class _Scan:
                     self._stop(start, f"unreadable record at byte {start}: {exc}")
                 return
             end = bounded.position
+            if record is _SKIPPED_INDEX:
+                self.readable_bytes = end
+                continue
             if first and not isinstance(record, Header):
                 self._stop(start, f"expected a Header record at byte {start}")
                 return
@@ -350,7 +386,8 @@ class _Scan:
             if isinstance(record, Chunk):
                 try:
                     data = _decompress(record)
-                    messages = _parse_chunk(data, start, self.defs, self.want_messages)
+                    messages = _parse_chunk(data, start, self.defs, self.want_messages,
+                                            self.topics)
                 except _Corrupt as exc:
                     self._stop(start, f"bad chunk at byte {start}: {exc}")
                     return
@@ -392,19 +429,27 @@ class _Scan:
 # -- messages -----------------------------------------------------------------------------
 
 
+_JSON_DECODE = json.JSONDecoder().decode  # stateless
+
+
+def _where(path: Path, raw: _Raw) -> str:
+    return f"{path}: message {raw.index} of the chunk at byte {raw.block_offset}"
+
+
 def _decode(path: Path, defs: _Defs, channel: Channel, raw: _Raw) -> LogMessage:
     """A LogMessage from a raw message; LogError when the payload is not a JSON object."""
     schema = defs.schemas.get(channel.schema_id) if channel.schema_id else None
-    where = f"{path}: message {raw.index} of the chunk at byte {raw.block_offset}"
     if channel.message_encoding != "json":
-        raise LogError(f"{where}: topic {channel.topic} uses message encoding "
+        raise LogError(f"{_where(path, raw)}: topic {channel.topic} uses message encoding "
                        f"{channel.message_encoding!r}; only json channels can be decoded")
-    try:
-        data = json.loads(raw.payload)
+    try:  # the decoder itself: json.loads would sniff the encoding of every payload
+        data = _JSON_DECODE(raw.payload.decode("utf-8"))
     except (ValueError, UnicodeDecodeError) as exc:
-        raise LogError(f"{where}: topic {channel.topic}: payload is not JSON: {exc}") from None
+        raise LogError(f"{_where(path, raw)}: topic {channel.topic}: payload is not JSON: "
+                       f"{exc}") from None
     if not isinstance(data, dict):
-        raise LogError(f"{where}: topic {channel.topic}: payload is not a JSON object")
+        raise LogError(f"{_where(path, raw)}: topic {channel.topic}: payload is not a JSON "
+                       "object")
     return LogMessage(
         topic=channel.topic,
         log_time_ns=raw.log_time,
@@ -429,13 +474,16 @@ def iter_messages(
     log_time_order: bool = False,
     select: Select | None = None,
     on_tear: Callable[[Tear], None] | None = None,
+    topics: Iterable[str] | None = None,
 ) -> Iterator[LogMessage]:
     """Every readable message of a segment, sealed or torn, in file order (or log-time
     order, ties in file order). A torn tail ends the iteration cleanly and is reported
     to ``on_tear`` (default: a logged warning). LogError for a missing or non-MCAP file.
+    ``topics`` (a fast filter, applied before ``select``) keeps only those topics.
     """
     path = Path(path)
-    scan = _Scan(path)
+    scan = _Scan(path, topics=frozenset(topics) if topics is not None else None,
+                 index_records=False)
     orphans = 0
     if log_time_order:
         source = _ordered(scan)

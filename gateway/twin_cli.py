@@ -106,7 +106,7 @@ def read_segments(files: Sequence[Path], topics: Iterable[str] | None = None
 
     for path in files:
         msgs = [(m.publish_time_ns, i, m.topic, m.data)
-                for i, m in enumerate(iter_messages(path, select=select))]
+                for i, m in enumerate(iter_messages(path, select=select, topics=wanted))]
         msgs.sort()
         yield [(topic, t_ns, data) for t_ns, _, topic, data in msgs]
 

@@ -307,6 +307,19 @@ def test_select_filters_before_decoding(sealed: Path) -> None:
     assert len(seen) == 240 and {m.topic for m in messages} == {"/gps/fix"}
 
 
+def test_a_topics_filter_keeps_exactly_those_messages(sealed: Path, tmp_path: Path) -> None:
+    everything = list(iter_messages(sealed))
+    only = list(iter_messages(sealed, topics={"/gps/fix"}))
+    assert only == [m for m in everything if m.topic == "/gps/fix"] and only
+    torn = tmp_path / "torn.mcap"
+    torn.write_bytes(sealed.read_bytes()[: sealed.stat().st_size * 2 // 3])
+    tears: list[object] = []
+    cut = list(iter_messages(torn, topics={"/gps/fix"}, on_tear=tears.append))
+    full: list[object] = []
+    assert cut == [m for m in iter_messages(torn, on_tear=full.append) if m.topic == "/gps/fix"]
+    assert tears == full and tears  # the same tear, at the same byte
+
+
 def _foreign(path: Path, *, encoding: str = "json", chunking: bool = True) -> None:
     with open(path, "wb") as f:
         w = Writer(f, use_chunking=chunking)
