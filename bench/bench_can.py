@@ -3,17 +3,19 @@ the CPU cost of the live driver at 2000 frames/s (the stress car's CAN load).
 
 Prints figures; not a pass/fail test. Frames are the WaveSculptor22 emulator's own
 broadcasts of the built-in trajectory, so the benchmark runs without shared/ data.
-Two live figures run the real driver (python-can Notifier, the gateway Bus and the
-MCAP sink threads, as ``sungate run`` wires them) at 2000 frames/s:
+The live figures run the real driver (its receive and supervisor threads, the gateway
+Bus and the MCAP sink thread, as ``sungate run`` wires them) at 2000 frames/s:
 
 * ``virtual``: a sender thread in this process paces the frames onto a python-can
   ``virtual`` bus; its own CPU time (``time.thread_time``) is subtracted from the
   process's (``getrusage``). The sender still competes for the GIL, which inflates it.
 * ``slcan``: a child process writes the LAWICEL lines an slcan USB adapter would send
   into a pty, which :class:`drivers.slcan_bus.SlcanBus` reads; the figure is the whole
-  gateway process's CPU time over wall time, nothing subtracted.
+  gateway process's CPU time over wall time, nothing subtracted. The adapter stamps its
+  lines (``Z1``, as SlcanBus asks) unless the mode says it has no timestamps.
 
-Each live figure also lists CPU seconds per thread (``/proc/self/task``).
+Each live figure also gives the gateway threads' CPU alone (the sum over this process's
+threads from ``/proc/self/task``, the sender's excluded) and lists it per thread.
 """
 
 from __future__ import annotations
@@ -144,20 +146,27 @@ def _thread_share(before: dict[str, float], after: dict[str, float], wall: float
     return {_short(n): v for n, v in sorted(shares.items(), key=lambda kv: -kv[1]) if v > 0}
 
 
+def _gateway_share(threads: dict[str, float]) -> float:
+    """% of one core of the gateway's threads: all but the bench's own (main, sender)."""
+    return sum(v for n, v in threads.items() if n not in ("MainThread (bench)", "sender"))
+
+
 def _short(name: str) -> str:
-    return "notifier" if name.startswith("Notifier for bus") else name
+    return "MainThread (bench)" if name == "MainThread" else name
 
 
-def bench_live(frames: list[CanFrame], seconds: float, tmp: Path) -> dict[str, object]:
-    """The real driver at TARGET_FPS on a virtual bus: CPU share of one core."""
+def bench_live(frames: list[CanFrame], seconds: float, tmp: Path, *,
+               rx_linger_s: float | None = None) -> dict[str, object]:
+    """The real driver at TARGET_FPS on a virtual bus: CPU share of one core
+    (``rx_linger_s``: the driver's setting; None: its default)."""
     channel = f"bench-can-{os.getpid()}"
     clock = Clock()
     bus = Bus()
     sink = McapSink(tmp, "bench", "live", clock=clock, flush_interval_s=1.0)
     bus.add_sink(sink)
     bus.start()
-    driver = MotorCanDriver(CanSettings(interface="virtual", channel=channel), bus.publish,
-                            clock)
+    driver = MotorCanDriver(CanSettings(interface="virtual", channel=channel,
+                                        rx_linger_s=rx_linger_s), bus.publish, clock)
     driver.start()
     sender = can.Bus(interface="virtual", channel=channel)
     msgs = [to_message(f) for f in frames]
@@ -199,7 +208,8 @@ def bench_live(frames: list[CanFrame], seconds: float, tmp: Path) -> dict[str, o
     sender.shutdown()
     return {"sent": sent[0], "received": frames_seen, "wall_s": wall,
             "cpu_s": cpu, "sender_cpu_s": sender_cpu[0], "threads": threads,
-            "core_pct": 100.0 * cpu / wall, "records": sink.status().get("messages", 0)}
+            "core_pct": 100.0 * cpu / wall, "gateway_pct": _gateway_share(threads),
+            "records": sink.status().get("messages", 0)}
 
 
 # The emulated adapter: waits for the host's "O" (open), then for "go" on stdin, then
@@ -208,7 +218,7 @@ _ADAPTER = r"""
 import os, select, sys, time
 fd, fps, seconds, burst_s = int(sys.argv[1]), *map(float, sys.argv[2:5])
 with open(sys.argv[5], "rb") as f:
-    lines = [line + b"\r" for line in f.read().split(b"\r")[:-1]]
+    lines = f.read().split(b"\r")[:-1]
 seen = b""
 while b"O\r" not in seen:
     if select.select([fd], [], [], 10)[0]:
@@ -216,12 +226,16 @@ while b"O\r" not in seen:
     else:
         sys.exit("the host never opened the adapter")
 sys.stdin.readline()
+while select.select([fd], [], [], 0)[0]:
+    seen += os.read(fd, 4096)
+stamps = seen.rfind(b"Z1\r") > seen.rfind(b"Z0\r")  # Z1 after open? (spec section 3)
 start = time.perf_counter()
 k = 0
 while (now := time.perf_counter()) < start + seconds:
     due = int((now - start) * fps)
     if due > k:
-        os.write(fd, b"".join(lines[i % len(lines)] for i in range(k, due)))
+        tail = b"%04X\r" % (int(time.monotonic() * 1000) % 60000) if stamps else b"\r"
+        os.write(fd, b"".join(lines[i % len(lines)] + tail for i in range(k, due)))
         k = due
     while select.select([fd], [], [], 0)[0]:
         os.read(fd, 4096)
@@ -231,9 +245,10 @@ print(k, flush=True)
 
 
 def bench_live_slcan(frames: list[CanFrame], seconds: float, tmp: Path, *,
-                     rx_batch_s: float = 0.0) -> dict[str, object]:
+                     rx_batch_s: float | None = None, adapter_timestamps: bool = True
+                     ) -> dict[str, object]:
     """The real driver at TARGET_FPS behind an slcan adapter emulated by a child process:
-    the whole gateway process's CPU share of one core (``rx_batch_s``: SlcanBus's option)."""
+    the whole gateway process's CPU share of one core (keywords: SlcanBus's options)."""
     master, slave = pty.openpty()
     tty.setraw(master)
     tty.setraw(slave)
@@ -248,8 +263,9 @@ def bench_live_slcan(frames: list[CanFrame], seconds: float, tmp: Path, *,
     sink = McapSink(tmp, "bench", "live-slcan", clock=clock, flush_interval_s=1.0)
     bus.add_sink(sink)
     bus.start()
-    options: dict[str, object] = {"sleep_after_open": 0.0, "tty_baudrate": 115200}
-    if rx_batch_s:
+    options: dict[str, object] = {"sleep_after_open": 0.0, "tty_baudrate": 115200,
+                                  "adapter_timestamps": adapter_timestamps}
+    if rx_batch_s is not None:
         options["rx_batch_s"] = rx_batch_s
     settings = CanSettings(interface="slcan", channel=os.ttyname(slave), bitrate=500_000,
                            bus_options=options)
@@ -277,6 +293,7 @@ def bench_live_slcan(frames: list[CanFrame], seconds: float, tmp: Path, *,
         os.close(slave)
     return {"sent": sent, "received": frames_seen, "wall_s": wall, "cpu_s": cpu,
             "threads": threads, "core_pct": 100.0 * cpu / wall,
+            "gateway_pct": _gateway_share(threads),
             "records": sink.status().get("messages", 0)}
 
 
@@ -307,9 +324,12 @@ def main() -> None:
             print(f"decode + log, {label + ':':19} {_range([r[0] for r in logged])} frames/s "
                   f"(McapSink zstd, {logged[0][2] / len(frames):.1f} B/frame on disk); that "
                   f"work at {TARGET_FPS} frames/s: {_range(work, '.1f')} % of one core")
-        modes: list[tuple[str, Callable[..., dict[str, object]], dict[str, float]]] = [
+        modes: list[tuple[str, Callable[..., dict[str, object]], dict[str, object]]] = [
             ("virtual", bench_live, {}), ("slcan", bench_live_slcan, {}),
-            ("slcan, rx_batch_s 0.02", bench_live_slcan, {"rx_batch_s": 0.02})]
+            ("slcan, adapter without timestamps", bench_live_slcan,
+             {"adapter_timestamps": False}),
+            ("slcan, no timestamps, rx_batch_s 0.02", bench_live_slcan,
+             {"adapter_timestamps": False, "rx_batch_s": 0.02})]
         live_frames = frames[:20_000]  # sent in a loop; 10 s at 2000 frames/s
         del frames, decoded
         gc.collect()
@@ -318,11 +338,13 @@ def main() -> None:
             lives = [bench(live_frames, 10.0, Path(tmp), **kwargs)
                      for _ in range(max(1, runs - 1))]
             pct = [float(live["core_pct"]) for live in lives]  # type: ignore[arg-type]
+            gw = [float(live["gateway_pct"]) for live in lives]  # type: ignore[arg-type]
             last = lives[-1]
             how = ("sender's own CPU subtracted" if name == "virtual" else
                    "whole process; SlcanBus on a pty fed by a child process")
             print(f"live at {TARGET_FPS} frames/s, {name + ':':8} {_range(pct, '.1f')} % of one "
-                  f"core ({how}; {last['received']}/{last['sent']} frames received, "
+                  f"core ({how}), gateway threads alone {_range(gw, '.1f')} % "
+                  f"({last['received']}/{last['sent']} frames received, "
                   f"{last['records']} records logged over {float(last['wall_s']):.1f} s)")
             print(f"  per thread (last run), % of one core: {_threads_text(last['threads'])}")
 

@@ -11,6 +11,7 @@ can_motor_controller.md §3. Malformed input never raises out of ``feed``: it is
 from __future__ import annotations
 
 import binascii
+import math
 from collections import Counter
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -157,12 +158,21 @@ def _parse_frame_checked(line: bytes, allow_timestamp: bool) -> tuple[CanFrame, 
 # -- what an adapter sends (host side) ---------------------------------------------------
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True, slots=True, init=False)
 class FrameEvent:
     """A frame the adapter received from the bus (``timestamp_ms`` after ``Z1``)."""
 
     frame: CanFrame
     timestamp_ms: int | None = None
+
+    def __init__(self, frame: CanFrame, timestamp_ms: int | None = None) -> None:
+        # The slots' own setters (one event per received frame), as in CanFrame.
+        _SET_EVENT_FRAME(self, frame)
+        _SET_EVENT_STAMP(self, timestamp_ms)
+
+
+_SET_EVENT_FRAME = FrameEvent.frame.__set__  # type: ignore[attr-defined]
+_SET_EVENT_STAMP = FrameEvent.timestamp_ms.__set__  # type: ignore[attr-defined]
 
 
 @dataclass(frozen=True, slots=True)
@@ -451,3 +461,55 @@ class TimestampUnwrapper:
         self._last_stamp = stamp_ms
         self._last_host_ns = host_ns
         return self._total_ms
+
+
+@dataclass
+class AdapterClock:
+    """Map the adapter's ``Z1`` stamps (ms, wrapping at 60 s) onto the host's clock.
+
+    A frame is read some time after the adapter stamped it, never before, so the offset
+    host − adapter of each frame is the true offset plus that delay: the smallest offset
+    seen (the lower envelope) is the best estimate. It is renewed every ``window_s`` from
+    that window's smallest, so a drifting adapter crystal is followed to within the
+    drift over one window (100 ppm × 10 s = 1 ms); a new smallest applies at once.
+    Wraps are unwrapped as :class:`TimestampUnwrapper` does (inlined: one call a frame).
+    """
+
+    window_s: float = 10.0
+    _last_stamp: int = -1
+    _last_host_s: float = 0.0
+    _device_ms: int = 0
+    _offset_s: float = math.inf
+    _window_min_s: float = math.inf
+    _window_end_s: float = -math.inf
+
+    def host_time(self, stamp_ms: int, host_s: float) -> float:
+        """When (host seconds) the adapter received the frame it stamped ``stamp_ms``,
+        given that the host read it at ``host_s``; never later than ``host_s``."""
+        last = self._last_stamp
+        if 0 <= last <= stamp_ms and host_s - self._last_host_s < 30.0:
+            # No wrap in between (one needs a later stamp smaller, or a minute's silence).
+            self._device_ms = device_ms = self._device_ms + stamp_ms - last
+        elif last < 0:
+            self._device_ms = device_ms = stamp_ms
+        else:  # the host's clock tells how many whole wraps went by (TimestampUnwrapper)
+            step = (stamp_ms - last) % TIMESTAMP_WRAP_MS
+            elapsed_ms = max(0.0, (host_s - self._last_host_s) * 1000.0)
+            wraps = max(0, round((elapsed_ms - step) / TIMESTAMP_WRAP_MS))
+            self._device_ms = device_ms = self._device_ms + step + wraps * TIMESTAMP_WRAP_MS
+        self._last_stamp = stamp_ms
+        self._last_host_s = host_s
+        device_s = device_ms / 1000.0
+        offset = host_s - device_s
+        if offset < self._offset_s:
+            self._offset_s = offset
+        if offset < self._window_min_s:
+            self._window_min_s = offset
+        if host_s >= self._window_end_s:
+            # A new window: the last one's lower envelope replaces the held offset, so a
+            # slow adapter clock (offset growing) is followed too.
+            self._offset_s = self._window_min_s
+            self._window_min_s = offset
+            self._window_end_s = host_s + self.window_s
+        t = device_s + self._offset_s
+        return t if t < host_s else host_s

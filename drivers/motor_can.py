@@ -1,7 +1,11 @@
 """The CAN motor-controller driver: any python-can interface, DBC decoding, polls, health.
 
-Frames arrive through a ``can.Notifier`` and go through :class:`drivers.can_dbc.MotorDecoder`
-(``/can/raw``, ``/motor/<message>``, ``/motor/state``). A supervisor thread owns the bus:
+A receive thread per connection reads the bus (a burst at a time: ``recv_frames`` where
+the bus has it, as :class:`drivers.slcan_bus.SlcanBus` does, else ``recv`` until empty) and
+hands the frames to :class:`drivers.can_dbc.MotorDecoder` (``/can/raw``,
+``/motor/<message>``, ``/motor/state``), the burst's records to the Bus in one
+``publish_many``; it replaces python-can's Notifier, whose thread would add a wake-up,
+a lock and a callback per frame. A supervisor thread owns the bus:
 it sends the configured polls (WaveSculptor22 RTRs, the Mitsuba request bitmask), the
 optional drive command, the slcan status poll, and reopens the bus with capped backoff
 when the adapter goes away. Error frames, bus-off, error-passive, unknown ids and short
@@ -60,10 +64,19 @@ LINK_ERRORS = (can.CanError, OSError)
 HOST_TIMESTAMPED = frozenset({"socketcan", "virtual", "slcan"})
 #: The receive linger by interface when the settings leave it unset: where frames carry
 #: their own receive time, waiting for a batch costs no timestamp accuracy.
+#: Each wake-up of the receive thread costs ~0.25–0.5 ms of CPU on a small VM (20 ms
+#: batches cost 1–2.5 % of a core, 50 ms 0.5–1 %: docs/PERFORMANCE.md). SocketCAN
+#: stays at 20 ms: a socket's default 212 kB receive buffer holds only a few hundred
+#: frames (each charged as a whole kernel buffer), tens of ms of a saturated bus.
 DEFAULT_RX_LINGER_S: Mapping[str, float] = MappingProxyType({"socketcan": 0.02,
-                                                             "virtual": 0.02})
+                                                             "virtual": 0.05})
 MAX_FRAME_AGE_S = 0.5  # older (or from another clock): stamp with the time of handling
 BUS_STATES = ("active", "warning", "passive", "bus_off")
+RX_TIMEOUT_S = 0.1  # the receive thread's longest wait in recv: how soon it sees a stop
+RX_BATCH_MAX = 512  # frames handled per hand-off at most (a backlog goes in slices)
+#: The supervisor's longest sleep between ticks (shorter when a poll or drive command is
+#: due sooner; a lost bus or stop() wakes it at once).
+SUPERVISOR_MAX_WAIT_S = 0.25
 
 
 @dataclass(frozen=True, slots=True)
@@ -117,10 +130,16 @@ class CanSettings:
     status_poll_s: float = 1.0
     stall_s: float = 2.0
     bus_options: Mapping[str, Any] = field(default_factory=lambda: MappingProxyType({}))
-    #: After a frame that arrived while the reader was idle, the Notifier thread waits
+    #: After a frame that arrived while the reader was idle, the receive thread waits
     #: this long so the next frames are handled as one batch (one thread wake-up per
     #: period instead of per frame). None: :data:`DEFAULT_RX_LINGER_S` of the interface.
     rx_linger_s: float | None = None
+    #: "burst": the driver's own receive thread, a burst per wake-up (the default: a
+    #: third of the CPU); "notifier": python-can's Notifier, a callback per frame.
+    receive: str = "burst"
+
+
+RECEIVE_MODES = ("burst", "notifier")
 
 
 def settings_from_config(c: Any) -> CanSettings:
@@ -129,9 +148,10 @@ def settings_from_config(c: Any) -> CanSettings:
     bus_options: dict[str, Any] = {}
     if c.interface == "slcan":
         bus_options = {"tty_baudrate": c.tty_baudrate, "sleep_after_open": c.sleep_after_open_s}
-        rx_batch_s = getattr(c, "rx_batch_s", 0.0)  # not every config version has it
-        if rx_batch_s:
+        rx_batch_s = getattr(c, "rx_batch_s", None)  # not every config version has it
+        if rx_batch_s is not None:
             bus_options["rx_batch_s"] = rx_batch_s
+        bus_options["adapter_timestamps"] = getattr(c, "adapter_timestamps", True)
     signals = {f: getattr(c.signals, f) for f in (*MOTOR_STATE_FIELDS, "bus_current_sign",
                                                   "trigger") if getattr(c.signals, f, "")}
     return CanSettings(
@@ -147,7 +167,8 @@ def settings_from_config(c: Any) -> CanSettings:
                             bus_current=c.drive.bus_current),
         status_poll_s=c.status_poll_s, stall_s=c.stall_s,
         bus_options=MappingProxyType(bus_options),
-        rx_linger_s=getattr(c, "rx_linger_s", None))  # not every config version has it
+        rx_linger_s=getattr(c, "rx_linger_s", None),  # not every config version has it
+        receive=getattr(c, "receive", "burst"))
 
 
 def check_drive(drive: DriveSettings, prefix: str = "drive") -> None:
@@ -378,13 +399,19 @@ BusFactory = Callable[[CanSettings, Callable[[int], None], Callable[[], None]], 
 
 
 class _Listener(can.Listener):
-    """The Notifier's callbacks, forwarded to the driver."""
+    """``receive = "notifier"``: python-can's Notifier calls this for every frame."""
 
     def __init__(self, driver: MotorCanDriver) -> None:
         self.driver = driver
 
     def on_message_received(self, msg: can.Message) -> None:
-        self.driver._on_message(msg)
+        try:
+            frame = from_message(msg)
+        except ValueError:
+            with self.driver._lock:
+                self.driver.counters.error("bad_frame")
+            return
+        self.driver._on_frames([(frame, msg.timestamp)])
 
     def on_error(self, exc: Exception) -> None:
         self.driver._on_bus_error(exc)
@@ -440,14 +467,21 @@ class MotorCanDriver:
         if not 0.0 <= linger <= 0.1:
             raise ConfigError(f"rx_linger_s = {linger!r}; must be 0 (off) .. 0.1 s")
         self.rx_linger_s = linger
+        if settings.receive not in RECEIVE_MODES:
+            raise ConfigError(f"receive = {settings.receive!r}; allowed: "
+                              f"{', '.join(RECEIVE_MODES)}")
         self._host_stamped = settings.interface in HOST_TIMESTAMPED
         self.bus: can.BusABC | None = None
-        self.notifier: can.Notifier | None = None
+        self._rx_thread: threading.Thread | None = None
+        self._notifier: can.Notifier | None = None
+        self._rx_stop = threading.Event()
+        self._rx_error: Exception | None = None  # raised by recv after part of a burst
         self.tx_frames = 0
         self._factory = bus_factory
         self._backoff = backoff or Backoff()
         self._stop = threading.Event()
         self._lost = threading.Event()
+        self._wake = threading.Event()  # stop() and a lost bus wake the supervisor early
         self._lock = threading.Lock()  # decoder and counters vs. health snapshots
         self._send_lock = threading.Lock()
         self._thread: threading.Thread | None = None
@@ -467,6 +501,7 @@ class MotorCanDriver:
     def stop(self, timeout_s: float = 5.0) -> None:
         """Stop sending, close the bus, join the thread."""
         self._stop.set()
+        self._wake.set()
         if self._thread is not None:
             self._thread.join(timeout_s)
             self._thread = None
@@ -529,49 +564,98 @@ class MotorCanDriver:
         self.tx_frames += 1
         return True
 
-    # -- Notifier callbacks (reader thread) -----------------------------------------------
-    def _on_message(self, msg: can.Message) -> None:
-        try:
-            frame = from_message(msg)
-        except ValueError:
-            with self._lock:
-                self.counters.error("bad_frame")
-            return
-        t_ns = self.clock.now_ns()
-        age_s = -1.0
-        if self._host_stamped:
-            # Stamp with the interface's receive time: exact however late we handle it.
-            age_s = time.time() - msg.timestamp
-            if 0.0 < age_s < MAX_FRAME_AGE_S:
-                t_ns -= int(age_s * self.clock.speedup * 1e9)
-        try:
-            with self._lock:  # counts and bus state change together: health is consistent
-                records = self.decoder.decode(frame, t_ns, t_ns)
-                self.counters.records += len(records)
-                if frame.error:
-                    self.states.on_error_frame(frame)
+    # -- receive thread ------------------------------------------------------------------
+    def _receive(self, bus: can.BusABC, stop: threading.Event) -> None:
+        """Read bursts until ``stop`` or the bus fails (then the supervisor reconnects)."""
+        recv_frames = getattr(bus, "recv_frames", None)
+        while not stop.is_set():
+            try:
+                if recv_frames is not None:
+                    batch = recv_frames(RX_TIMEOUT_S)
                 else:
-                    self._last_frame_ns = t_ns
-                    self.states.on_frame()
-            self._publish_many(records)
-        except Exception:  # a bug must not end the Notifier thread
-            log.exception("%s: frame handling failed", self.name)
-            self.counters.error("internal")
-        linger = self.rx_linger_s
-        if linger and 0.0 <= age_s < linger / 2:
-            # A fresh frame: the reader had been waiting, so the queue is empty. Let the
-            # next frames gather (a backlog is old and handled without waiting). A plain
-            # sleep: an Event.wait costs twice its CPU here, and stop() can wait 0.1 s.
-            time.sleep(linger)
+                    batch = self._recv_burst(bus)
+            except Exception as exc:  # python-can raises many kinds for a vanished device
+                if not self._on_bus_error(exc):
+                    return
+                continue
+            fresh = bool(batch) and self._on_frames(batch)
+            exc, self._rx_error = self._rx_error, None
+            if exc is not None and not self._on_bus_error(exc):
+                return
+            if fresh and self.rx_linger_s:
+                # A fresh burst: the reader had been waiting, so the queue is empty. Let
+                # the next frames gather (a backlog is old and handled without waiting). A
+                # plain sleep: an Event.wait costs twice its CPU here; stop() waits for it.
+                time.sleep(self.rx_linger_s)
 
-    def _on_bus_error(self, exc: Exception) -> None:
+    def _recv_burst(self, bus: can.BusABC) -> list[tuple[CanFrame, float]]:
+        """One blocking ``recv``, then whatever else is queued, as (frame, time) pairs."""
+        msg = bus.recv(RX_TIMEOUT_S)
+        out: list[tuple[CanFrame, float]] = []
+        while msg is not None:
+            try:
+                out.append((from_message(msg), msg.timestamp))
+            except ValueError:
+                with self._lock:
+                    self.counters.error("bad_frame")
+            if len(out) >= RX_BATCH_MAX:
+                break
+            try:
+                msg = bus.recv(0)
+            except Exception as exc:  # the frames read so far still count
+                self._rx_error = exc
+                break
+        return out
+
+    def _on_frames(self, batch: Sequence[tuple[CanFrame, float]]) -> bool:
+        """Decode a burst and publish its records in one hand-off; True when its first
+        frame was fresh (received less than half the linger ago)."""
+        now_ns = self.clock.now_ns()
+        now_s = time.time()
+        host_stamped = self._host_stamped
+        scale = self.clock.speedup * 1e9
+        fresh = host_stamped and 0.0 <= now_s - batch[0][1] < self.rx_linger_s / 2
+        decode = self.decoder.decode
+        states = self.states
+        records: list[Record] = []
+        with self._lock:  # counts and bus state change together: health is consistent
+            for frame, received_s in batch:
+                t_ns = now_ns
+                if host_stamped:
+                    # Stamp with the interface's receive time: exact however late we are.
+                    age_s = now_s - received_s
+                    if 0.0 < age_s < MAX_FRAME_AGE_S:
+                        t_ns -= int(age_s * scale)
+                try:
+                    out = decode(frame, t_ns, t_ns)
+                    if frame.error:
+                        states.on_error_frame(frame)
+                    else:
+                        self._last_frame_ns = t_ns
+                        states.on_frame()
+                except Exception:  # a bug must not end the receive thread
+                    log.exception("%s: frame handling failed", self.name)
+                    self.counters.error("internal")
+                    continue
+                records += out
+            self.counters.records += len(records)
+        try:
+            self._publish_many(records)
+        except Exception:
+            log.exception("%s: publishing failed", self.name)
+            self.counters.error("internal")
+        return fresh
+
+    def _on_bus_error(self, exc: Exception) -> bool:
+        """Count a read error; False when the bus is lost (the supervisor reconnects)."""
         if isinstance(exc, ValueError) and not isinstance(exc, can.CanError):
             self.counters.error("bad_line")  # a malformed line from stock python-can slcan
-            return
+            return True
         if not self._lost.is_set():
             log.warning("%s: bus error (%s); reconnecting", self.name, exc)
         self._lost.set()
-        self._stop.wait(0.05)  # the Notifier retries at once: do not spin
+        self._wake.set()
+        return False
 
     def _on_status(self, flags: int) -> None:
         with self._lock:
@@ -594,7 +678,8 @@ class MotorCanDriver:
                     continue
                 now = self.clock.monotonic_ns()
                 self._tick(now)
-                self._stop.wait(self._wait_s(now))
+                self._wake.wait(self._wait_s(now))
+                self._wake.clear()
         finally:
             if self.commander is not None and self.bus is not None:
                 self.send(self.commander.frames(self.commander.velocity_rpm, 0.0)[0])
@@ -603,7 +688,7 @@ class MotorCanDriver:
     def _wait_s(self, now_ns: int) -> float:
         dues = [d for d in (self.polls.next_due_ns(),
                             self.commander.next_due_ns() if self.commander else None) if d]
-        wait_ns = min([*(d - now_ns for d in dues), 50_000_000])
+        wait_ns = min([*(d - now_ns for d in dues), int(SUPERVISOR_MAX_WAIT_S * 1e9)])
         return max(0.001, self.clock.wall_seconds(wait_ns / 1e9))
 
     def _tick(self, now_ns: int) -> None:
@@ -647,11 +732,13 @@ class MotorCanDriver:
             return False
         self._lost.clear()
         self.bus = bus
-        try:
-            self.notifier = can.Notifier(bus, [_Listener(self)], timeout=0.1)
-        except Exception:
-            self._teardown(lost=True)
-            raise
+        if self.settings.receive == "notifier":
+            self._notifier = can.Notifier(bus, [_Listener(self)], timeout=RX_TIMEOUT_S)
+        else:
+            self._rx_stop = stop = threading.Event()
+            self._rx_thread = threading.Thread(target=self._receive, args=(bus, stop),
+                                               name=f"can-rx-{self.name}", daemon=True)
+            self._rx_thread.start()
         self._backoff.reset()
         self._last_frame_ns = self.clock.now_ns()
         self.counters.connected_at(self.clock.now_ns(), first=not self._ever_connected)
@@ -661,10 +748,13 @@ class MotorCanDriver:
         return True
 
     def _teardown(self, *, lost: bool) -> None:
-        notifier, bus = self.notifier, self.bus
-        self.notifier = None
+        rx, bus, notifier = self._rx_thread, self.bus, self._notifier
+        self._rx_thread = self._notifier = None
+        self._rx_stop.set()
         if notifier is not None:
             notifier.stop(timeout=1.0)
+        if rx is not None and rx is not threading.current_thread():
+            rx.join(timeout=1.0)
         with self._send_lock:
             self.bus = None
         if bus is not None:

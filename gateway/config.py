@@ -152,12 +152,17 @@ class CanConfig:
     sleep_after_open_s: float = 2.0
     status_poll_s: float = 1.0
     stall_s: float = 2.0
-    # Reception batching (docs/PERFORMANCE.md): after an idle frame the reader waits this
-    # long to handle the next ones together (unset: 20 ms on virtual/socketcan, else 0;
-    # stamps keep the interface's receive time). slcan has no receive time, so its own
-    # batching (rx_batch_s) is off by default: it may stamp frames up to that late.
+    # Reception (docs/PERFORMANCE.md): "burst" is the driver's own receive thread, a burst
+    # per wake-up; "notifier" python-can's Notifier, a callback per frame (three times the
+    # CPU). After an idle frame the reader waits rx_linger_s to take the next ones together
+    # (unset: 50 ms on virtual, 20 ms on socketcan, else 0; stamps keep the interface's
+    # receive time). slcan: adapter_timestamps switches on the adapter's own receive
+    # times (Z1), which let it batch reads (rx_batch_s; unset: automatic while frames are
+    # stamped, 0: off).
+    receive: str = "burst"
     rx_linger_s: float | None = None
-    rx_batch_s: float = 0.0
+    rx_batch_s: float | None = None
+    adapter_timestamps: bool = True
     poll: CanPollConfig = field(default_factory=CanPollConfig)
     drive: CanDriveConfig = field(default_factory=CanDriveConfig)
     signals: CanSignalsConfig = field(default_factory=CanSignalsConfig)
@@ -323,6 +328,7 @@ _CHOICES: dict[tuple[str, str], tuple[object, ...]] = {
     ("logging", "compression"): ("zstd", "lz4", "none"),
     ("uplink", "compression"): ("zstd", "none"),
     ("can", "controller"): ("wavesculptor22", "mitsuba"),
+    ("can", "receive"): ("burst", "notifier"),
     ("poll", "mode"): ("none", "rtr", "mitsuba"),
     ("logging", "fsync"): ("every_flush", "interval", "never"),
 }

@@ -192,3 +192,34 @@ def test_split_gives_what_byte_by_byte_feeding_gives(pieces, data):
         want += one_by_one.feed(wire[i:i + 1])
     assert got == want
     assert chunked.stats() == one_by_one.stats() and chunked.buffered == one_by_one.buffered
+
+
+def test_adapter_clock_maps_stamps_onto_the_host_clock():
+    clock = lawicel.AdapterClock()
+    # the adapter's counter is at 59 990 ms when the host clock reads 100 s; frames take
+    # 1..3 ms to be read. The lower envelope gives the offset within the smallest delay.
+    times = []
+    for i in range(200):  # 10 ms apart, across the 60 000 ms wrap
+        stamp = (59_990 + 10 * i) % lawicel.TIMESTAMP_WRAP_MS
+        rx = 100.0 + 0.010 * i
+        read = rx + 0.001 + 0.002 * (i % 3 == 1)
+        times.append((clock.host_time(stamp, read), rx, read))
+    assert all(t <= read for t, _, read in times)
+    assert max(abs(t - rx) for t, rx, _ in times[1:]) < 0.0015
+    # read late and in a batch: each keeps its own time
+    assert abs(clock.host_time(1_990, 102.5) - 102.0) < 0.0015
+    # two silent minutes and more: the host clock says how many wraps went by
+    assert abs(clock.host_time(2_000, 222.0 + 0.001) - 222.0) < 0.0015
+
+
+@pytest.mark.parametrize("ppm", [-200.0, 200.0])
+def test_adapter_clock_follows_a_drifting_adapter(ppm):
+    clock = lawicel.AdapterClock(window_s=10.0)
+    errors = []
+    for i in range(6000):  # 60 s of frames every 10 ms, read 0.5..2.5 ms late
+        rx = 50.0 + 0.010 * i
+        stamp = int(rx * (1 + ppm * 1e-6) * 1000) % lawicel.TIMESTAMP_WRAP_MS
+        t = clock.host_time(stamp, rx + 0.0005 + 0.002 * ((i * 7) % 5) / 4)
+        errors.append(t - rx)
+    # within the ms resolution plus the drift over two windows (200 ppm x 20 s = 4 ms)
+    assert max(abs(e) for e in errors[1000:]) < 0.0055, max(errors[1000:])

@@ -12,6 +12,7 @@ import can
 import pytest
 
 from drivers.backoff import Backoff
+from drivers.can_frame import CanFrame
 from drivers.motor_can import (
     CanSettings,
     DriveSettings,
@@ -82,6 +83,28 @@ def test_broadcasts_become_records_that_fit_the_catalogue(channel, stack):
     h = driver.health()
     assert h["connected"] and h["errors"] == 0 and h["frames"] > 50
     assert h["bus_state"] == "active" and h["interface"] == "virtual"
+
+
+@pytest.mark.parametrize("receive", ["burst", "notifier"])
+def test_both_receive_paths_give_the_same_kind_of_records(channel, stack, receive):
+    clock = Clock(speedup=4.0)
+    plant = TrackTrajectory(start_utc_ns=clock.now_ns())
+    start(stack, Ws22Emulator(plant, clock, channel=channel),
+          DriverControlsEmulator(plant, clock, channel=channel))
+    sink = Sink()
+    driver = MotorCanDriver(CanSettings(interface="virtual", channel=channel,
+                                        receive=receive), sink, clock)
+    start(stack, driver)
+    assert wait_for(lambda: sink.topics()["/motor/state"] >= 10, 10.0)
+    assert sink.topics()["/can/raw"] > 50 and driver.health()["errors"] == 0
+    stamps = [r.t_ns for r in sink.records if r.topic == "/can/raw"]
+    assert stamps == sorted(stamps)  # one reader, in bus order, either way
+
+
+def test_an_unknown_receive_mode_is_refused():
+    with pytest.raises(ConfigError, match="receive"):
+        MotorCanDriver(CanSettings(interface="virtual", channel="x", receive="polling"),
+                       Sink(), Clock())
 
 
 def test_rtr_polling_of_a_quiet_controller(channel, stack):
@@ -286,9 +309,58 @@ def test_receive_linger_batches_frames_but_keeps_their_receive_times(channel, st
 
 def test_receive_linger_defaults_by_interface():
     assert MotorCanDriver(CanSettings(interface="virtual", channel="x"), Sink(),
-                          Clock()).rx_linger_s == 0.02
+                          Clock()).rx_linger_s == 0.05
     assert MotorCanDriver(CanSettings(interface="slcan", channel="x"), Sink(),
                           Clock()).rx_linger_s == 0.0
     with pytest.raises(ConfigError, match="rx_linger_s"):
         MotorCanDriver(CanSettings(interface="virtual", channel="x", rx_linger_s=1.0), Sink(),
                        Clock())
+
+
+class BurstBus(can.BusABC):
+    """A bus with ``recv_frames`` (as SlcanBus has): one burst of three frames, then quiet."""
+
+    def __init__(self) -> None:
+        super().__init__(channel="burst")
+        self.bursts = [[(CanFrame(0x403, struct.pack("<ff", 100.0, 2.9)), 0.0),
+                        (CanFrame(0x402, struct.pack("<ff", 96.0, 3.5)), 0.0),
+                        (CanFrame(0x123, b"\x01"), 0.0)]]
+
+    def recv_frames(self, timeout):
+        if self.bursts:
+            return self.bursts.pop()
+        threading.Event().wait(timeout)
+        return []
+
+    def _recv_internal(self, timeout):
+        raise AssertionError("the driver reads a bus with recv_frames through it")
+
+    def send(self, msg, timeout=None) -> None:
+        pass
+
+
+def test_a_burst_is_decoded_and_handed_to_the_bus_at_once():
+    class Hub:
+        def __init__(self) -> None:
+            self.calls: list = []
+
+        def publish(self, record) -> None:
+            self.calls.append([record])
+
+        def publish_many(self, records) -> None:
+            self.calls.append(list(records))
+
+    hub = Hub()
+    driver = MotorCanDriver(CanSettings(), hub.publish, Clock(),
+                            bus_factory=lambda *a: BurstBus(), backoff=FAST)
+    driver.start()
+    try:
+        assert wait_for(lambda: hub.calls, 5.0)
+    finally:
+        driver.stop()
+    (records,) = hub.calls  # one hand-off for the whole burst
+    assert [r.topic for r in records] == ["/can/raw", "/motor/VelocityMeasurement",
+                                          "/motor/state", "/can/raw", "/motor/BusMeasurement",
+                                          "/can/raw"]
+    h = driver.health()
+    assert h["frames"] == 3 and h["unknown_ids"] == 1 and h["records"] == 6
