@@ -457,7 +457,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_demo)
 
     p = sub.add_parser("emulate", help="run only the emulated devices (for another gateway)",
-                       description="Runs the vehicle trajectory and the device emulators on "
+                       description="Runs the vehicle plant (a scenario) and the emulators on "
                        "ptys until killed. Prints the device paths as JSON and writes them to "
                        "--ports; point 'sungate run --port DEVICE=PATH' at them.")
     p.add_argument("-c", "--config", metavar="CAR.toml", help="car file (which devices)")
