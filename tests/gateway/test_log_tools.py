@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import argparse
 import json
 from pathlib import Path
 from typing import Any
@@ -14,17 +13,13 @@ from gateway.log_reader import iter_messages, segment_info
 from gateway.log_tools import configure_parser, format_utc, parse_time_ns
 from gateway.mcap_log import McapSink
 from gateway.record import Record
+from tests.cli_run import run_subcommand
 from tests.fake_time import UTC0, FakeTime
 
 
 def run(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str, str]:
     """Parse like ``sungate log ...`` and call the chosen func(args)."""
-    parser = argparse.ArgumentParser(prog="sungate log")
-    configure_parser(parser)
-    args = parser.parse_args(argv)
-    status = args.func(args)
-    out, err = capsys.readouterr()
-    return status, out, err
+    return run_subcommand(configure_parser, "sungate log", capsys, *argv)
 
 
 @pytest.fixture(scope="module")

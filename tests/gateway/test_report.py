@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import argparse
 import math
 from pathlib import Path
 
@@ -12,16 +11,13 @@ from gateway.clock import Clock
 from gateway.mcap_log import McapSink
 from gateway.record import Record
 from gateway.report import configure_parser, distance_m, energy_kwh
+from tests.cli_run import run_subcommand
 from tests.fake_time import FakeTime
 
 
 def run(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str, str]:
-    parser = argparse.ArgumentParser(prog="sungate report")
-    configure_parser(parser)
-    args = parser.parse_args(argv)
-    status = args.func(args)
-    out, err = capsys.readouterr()
-    return status, out, err
+    """Parse like ``sungate report ...`` and call the chosen func(args)."""
+    return run_subcommand(configure_parser, "sungate report", capsys, *argv)
 
 
 @pytest.fixture(scope="module")

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import argparse
 import json
 import threading
 from pathlib import Path
@@ -17,6 +16,7 @@ from gateway.mcap_log import McapSink
 from gateway.record import Record
 from gateway.twin_cli import configure_parser, read_records, replay
 from gateway.twin_sink import TwinSink, load_twin_model
+from tests.cli_run import run_subcommand
 from tests.fake_time import FakeTime
 from twin_runtime.model import TwinModel, save_model
 from twin_runtime.twin import Twin
@@ -25,12 +25,8 @@ DRIVE_S = 600.0
 
 
 def run(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str, str]:
-    parser = argparse.ArgumentParser(prog="sungate twin")
-    configure_parser(parser)
-    args = parser.parse_args(argv)
-    status = args.func(args)
-    out, err = capsys.readouterr()
-    return status, out, err
+    """Parse like ``sungate twin ...`` and call the chosen func(args)."""
+    return run_subcommand(configure_parser, "sungate twin", capsys, *argv)
 
 
 @pytest.fixture(scope="module")
