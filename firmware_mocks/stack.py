@@ -21,6 +21,9 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 
 DEVICES = ("wtgahrs1", "nmea", "can", "daq")
+# The past a live plant keeps for the emulators' queries: they ask for now or a moment
+# ago, so ten minutes bound its memory (~14 MB) however long the stack runs.
+LIVE_HISTORY_S = 600.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -67,7 +70,7 @@ class MockStack:
 
             # Plant time 0 is the clock's time 0, which is what emulators pass as t_s.
             plant = VehiclePlant(load_scenario(options.scenario or "paper-track-40kmh"),
-                                 start_utc_ns=clock.to_utc_ns(0))
+                                 start_utc_ns=clock.to_utc_ns(0), history_s=LIVE_HISTORY_S)
         self.plant: Plant = plant
         self.emulators: dict[str, SerialEmulator] = {}
 

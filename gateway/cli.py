@@ -194,7 +194,9 @@ def _mock_plant(args: argparse.Namespace, clock: Any) -> Any:
     if getattr(args, "seed", None) is not None:
         scenario = dataclasses.replace(scenario, run=dataclasses.replace(
             scenario.run, seed=args.seed))
-    return VehiclePlant(scenario, start_utc_ns=clock.to_utc_ns(0))
+    from firmware_mocks.stack import LIVE_HISTORY_S
+
+    return VehiclePlant(scenario, start_utc_ns=clock.to_utc_ns(0), history_s=LIVE_HISTORY_S)
 
 
 def _write_truth(plant: Any, path: Path, at_s: float | None) -> None:
