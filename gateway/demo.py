@@ -19,7 +19,6 @@ import signal
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
@@ -104,9 +103,8 @@ def run_demo(plan: DemoPlan, out: Any = None) -> tuple[int, dict[str, Any]]:
         late_s = clock.elapsed_s()
         if late_s > 0:
             log.warning("the gateway started %.1f s of simulated time after t=0", late_s)
-        stopped = threading.Event()
         try:
-            _run_with_status(gw, plan, emulator, out, stopped)
+            _run_with_status(gw, plan, emulator, out)
         finally:
             gw.stop()
         truth = emulator.finish()
@@ -240,8 +238,8 @@ def _emulator(plan: DemoPlan, epoch: tuple[int, int], workdir: Path
             proc.wait(5.0)
 
 
-def _run_with_status(gw: Any, plan: DemoPlan, emulator: _EmulatorProcess, out: Any,
-                     stop: threading.Event) -> None:
+def _run_with_status(gw: Any, plan: DemoPlan, emulator: _EmulatorProcess, out: Any
+                     ) -> None:
     """Until ``plan.duration_s`` of simulated time: a status line every few wall seconds."""
     from gateway.cli import _stop_on_signals
 
@@ -258,7 +256,6 @@ def _run_with_status(gw: Any, plan: DemoPlan, emulator: _EmulatorProcess, out: A
             rate = (now[1] - last[1]) / max(1e-9, now[0] - last[0])
             last = now
             print(status_line(gw, rate), file=out, flush=True)
-    stop.set()
 
 
 def status_line(gw: Any, records_per_s: float) -> str:
