@@ -15,6 +15,7 @@ import io
 import json
 import logging
 import os
+import re
 import struct
 import zlib
 from collections.abc import Callable, Iterable, Iterator, Mapping
@@ -23,6 +24,7 @@ from pathlib import Path
 from typing import Any, BinaryIO
 
 import lz4.frame
+import orjson
 import zstandard
 from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
@@ -430,6 +432,8 @@ class _Scan:
 
 
 _JSON_DECODE = json.JSONDecoder().decode  # stateless
+_ORJSON_LOADS = orjson.loads
+_TWENTY_DIGITS = re.compile(rb"[0-9]{20}").search
 
 
 def _where(path: Path, raw: _Raw) -> str:
@@ -437,27 +441,56 @@ def _where(path: Path, raw: _Raw) -> str:
 
 
 def _decode(path: Path, defs: _Defs, channel: Channel, raw: _Raw) -> LogMessage:
-    """A LogMessage from a raw message; LogError when the payload is not a JSON object."""
+    """A LogMessage from a raw message; LogError when the payload is not a JSON object.
+
+    orjson first (3x json here: decoding was a fifth of ``twin replay``); what it refuses
+    (NaN/Infinity literals other writers use, numbers beyond a double) is read by json,
+    whose error message is the one reported. So is any payload with a run of 20 digits:
+    orjson reads integers beyond 64 bits as floats, json exactly.
+    """
     schema = defs.schemas.get(channel.schema_id) if channel.schema_id else None
     if channel.message_encoding != "json":
         raise LogError(f"{_where(path, raw)}: topic {channel.topic} uses message encoding "
                        f"{channel.message_encoding!r}; only json channels can be decoded")
-    try:  # the decoder itself: json.loads would sniff the encoding of every payload
-        data = _JSON_DECODE(raw.payload.decode("utf-8"))
-    except (ValueError, UnicodeDecodeError) as exc:
-        raise LogError(f"{_where(path, raw)}: topic {channel.topic}: payload is not JSON: "
-                       f"{exc}") from None
-    if not isinstance(data, dict):
+    payload = raw.payload
+    try:
+        if _TWENTY_DIGITS(payload) is not None:
+            raise ValueError("maybe an integer beyond 64 bits: orjson would round it")
+        data = _ORJSON_LOADS(payload)
+    except ValueError:  # orjson.JSONDecodeError
+        try:  # the decoder itself: json.loads would sniff the encoding of every payload
+            data = _JSON_DECODE(raw.payload.decode("utf-8"))
+        except (ValueError, UnicodeDecodeError) as exc:
+            raise LogError(f"{_where(path, raw)}: topic {channel.topic}: payload is not "
+                           f"JSON: {exc}") from None
+    if type(data) is not dict:
         raise LogError(f"{_where(path, raw)}: topic {channel.topic}: payload is not a JSON "
                        "object")
-    return LogMessage(
-        topic=channel.topic,
-        log_time_ns=raw.log_time,
-        publish_time_ns=raw.publish_time,
-        sequence=raw.sequence,
-        schema_name=schema.name if schema is not None else "",
-        data=data,
-    )
+    return _new_message(channel.topic, raw.log_time, raw.publish_time, raw.sequence,
+                        schema.name if schema is not None else "", data)
+
+
+def _new_message(topic: str, log_time_ns: int, publish_time_ns: int, sequence: int,
+                 schema_name: str, data: dict[str, Any]) -> LogMessage:
+    """A LogMessage through the slots' own setters: a third of the frozen __init__'s cost
+    (one per message read)."""
+    m = _NEW_MESSAGE(LogMessage)
+    _SET_TOPIC(m, topic)
+    _SET_LOG_TIME(m, log_time_ns)
+    _SET_PUBLISH_TIME(m, publish_time_ns)
+    _SET_SEQUENCE(m, sequence)
+    _SET_SCHEMA_NAME(m, schema_name)
+    _SET_MESSAGE_DATA(m, data)
+    return m
+
+
+_NEW_MESSAGE = object.__new__
+_SET_TOPIC = LogMessage.topic.__set__  # type: ignore[attr-defined]
+_SET_LOG_TIME = LogMessage.log_time_ns.__set__  # type: ignore[attr-defined]
+_SET_PUBLISH_TIME = LogMessage.publish_time_ns.__set__  # type: ignore[attr-defined]
+_SET_SEQUENCE = LogMessage.sequence.__set__  # type: ignore[attr-defined]
+_SET_SCHEMA_NAME = LogMessage.schema_name.__set__  # type: ignore[attr-defined]
+_SET_MESSAGE_DATA = LogMessage.data.__set__  # type: ignore[attr-defined]
 
 
 Select = Callable[[str, int, int], bool]

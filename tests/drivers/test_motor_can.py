@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import random
 import re
 import struct
@@ -101,7 +102,7 @@ def test_both_receive_paths_give_the_same_kind_of_records(channel, stack, receiv
     # One reader, in bus order, either way. The two emulators' threads stamp a frame as
     # they send it and then queue it, so neighbours from different senders may be
     # inverted by the time between those two steps (tens of us; 4x here): not more.
-    inversions = [a - b for a, b in zip(stamps, stamps[1:]) if b < a]
+    inversions = [a - b for a, b in itertools.pairwise(stamps) if b < a]
     assert max(inversions, default=0) < 20_000_000, inversions
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import io
 import json
 import logging
+import math
 import struct
 import tempfile
 from pathlib import Path
@@ -320,14 +321,41 @@ def test_a_topics_filter_keeps_exactly_those_messages(sealed: Path, tmp_path: Pa
     assert tears == full and tears  # the same tear, at the same byte
 
 
-def _foreign(path: Path, *, encoding: str = "json", chunking: bool = True) -> None:
+def _foreign(path: Path, *, encoding: str = "json", chunking: bool = True,
+             payloads: list[bytes] | None = None) -> None:
+    if payloads is None:
+        payloads = [json.dumps({"i": i}).encode() for i in range(3)]
     with open(path, "wb") as f:
         w = Writer(f, use_chunking=chunking)
         w.start()
         cid = w.register_channel("/x", encoding, 0)
-        for i in range(3):
-            w.add_message(cid, log_time=i, data=json.dumps({"i": i}).encode(), publish_time=i)
+        for i, data in enumerate(payloads):
+            w.add_message(cid, log_time=i, data=data, publish_time=i)
         w.finish()
+
+
+def test_other_writers_json_reads_as_json_reads_it(tmp_path: Path) -> None:
+    """NaN/Infinity literals, huge numbers and non-ASCII escapes (Python's json writes
+    them; the fast decoder refuses some) read as the standard library reads them."""
+    data = [{"nan": float("nan"), "inf": float("-inf")}, {"big": 2**70, "e": 1e-7},
+            {"s": "\u00e9\u2603", "raw": "é"}]
+    path = tmp_path / "foreign.mcap"
+    _foreign(path, payloads=[json.dumps(d, ensure_ascii=i != 2).encode()
+                             for i, d in enumerate(data)])
+    got = [m.data for m in read_all(path)[0]]
+    assert math.isnan(got[0]["nan"]) and got[0]["inf"] == float("-inf")
+    assert got[1:] == data[1:] and type(got[1]["big"]) is int
+
+
+@pytest.mark.parametrize("payload, match", [
+    (b"[1, 2]", "not a JSON object"), (b'{"a": 1', "not JSON"),
+    (b'{"a": "\xff"}', "not JSON"), (b"", "not JSON")])
+def test_bad_payloads_are_log_errors_naming_the_topic(tmp_path: Path, payload: bytes,
+                                                       match: str) -> None:
+    path = tmp_path / "bad.mcap"
+    _foreign(path, payloads=[payload])
+    with pytest.raises(LogError, match=f"topic /x: payload is {match}"):
+        list(iter_messages(path))
 
 
 def test_loose_messages_without_chunks(tmp_path: Path) -> None:
