@@ -13,6 +13,7 @@ replug it is closed and has no bit rate, like a fresh USB device.
 from __future__ import annotations
 
 import logging
+import time
 import uuid
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -215,9 +216,6 @@ class SlcanAdapterEmulator(SerialEmulator):
         if not self.port.plugged:
             self._drain_bus(t_s, forward=False)
 
-    def _t_ms(self, t_s: float) -> int:
-        return int(t_s * 1000)
-
     def on_host_bytes(self, data: bytes, t_s: float) -> None:
         """Commands: replies queue for the host, frames go onto the bus."""
         for cmd in self.commands.feed(data):
@@ -234,11 +232,15 @@ class SlcanAdapterEmulator(SerialEmulator):
         bus = self.bus
         if bus is None:
             return b""
-        t_ms = self._t_ms(t_s)
+        # The adapter's millisecond counter runs on real time from its own crystal, not on
+        # the emulation's (sped-up) clock, and stamps a frame when it arrives on the bus:
+        # the virtual bus's send time (wall clock), carried onto the monotonic axis.
+        to_mono = time.monotonic() - time.time()
         while True:
             msg = bus.recv(0)
             if msg is None:
                 break
+            t_ms = int((msg.timestamp + to_mono) * 1000) % lawicel.TIMESTAMP_WRAP_MS
             line = self.device.on_bus_frame(from_message(msg), t_ms)
             if forward:
                 out += line

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import threading
+import time
+
 import can
 import pytest
 
@@ -143,3 +146,41 @@ def test_project_slcan_bus_reads_status_and_survives_garbage(adapter):
         assert bus.decoder.bad_lines == 1
     finally:
         bus.shutdown()
+
+
+def test_adapter_stamps_count_real_milliseconds_under_a_sped_up_clock(tmp_path):
+    """A real adapter's counter runs on its crystal: an emulation at 20x must not make it
+    run 20x fast (the host would map its stamps to nonsense and fall back to read times,
+    stamping CAN records up to a batch late on the emulation's axis)."""
+    clock = Clock(speedup=20.0)
+    emu = SlcanAdapterEmulator(TrackTrajectory(), clock, PtyPort(tmp_path / "slcan"))
+    emu.start()
+    node = can.Bus(interface="virtual", channel=emu.channel)
+    bus = SlcanBus(emu.port.path, bitrate=500_000, sleep_after_open=0)
+    try:
+        assert wait_for(lambda: emu.device.is_open and emu.device.timestamps, 3.0)
+        sent: dict[int, float] = {}
+
+        def send() -> None:
+            for k in range(300):  # a frame every 5 ms for 1.5 s
+                sent[k] = time.time()
+                node.send(to_message(CanFrame(0x100 + k, bytes(8))))
+                time.sleep(0.005)
+
+        sender = threading.Thread(target=send)
+        sender.start()
+        got: list[tuple[int, float]] = []
+        while sender.is_alive() or len(got) < 300:
+            msg = bus.recv(0.5)
+            if msg is None:
+                break
+            got.append((msg.arbitration_id - 0x100, msg.timestamp))
+        sender.join()
+        assert [k for k, _ in got] == list(range(300))
+        # after the mapping has seen a few batches, each stamp is the arrival time
+        errors = [stamp - sent[k] for k, stamp in got[100:]]
+        assert max(abs(e) for e in errors) < 0.01, (min(errors), max(errors))
+    finally:
+        bus.shutdown()
+        node.shutdown()
+        emu.stop()
