@@ -28,14 +28,8 @@ SCENARIOS = ("paper-track-40kmh", "heavy-wide-track", "cloudy-windy")
 
 
 def _config(scenario: object) -> TwinConfig:
-    """What the team knows about its car: the datasheet and scale figures of the
-    scenario's [vehicle] section, not this surface's rolling coefficient nor the aux load
-    (the twin learns those; the same rule as the tests' config)."""
-    ve = scenario.vehicle  # type: ignore[attr-defined]
-    return TwinConfig(mass_kg=ve.mass_kg, cd=ve.cd, frontal_area_m2=ve.frontal_area_m2,
-                      wheel_radius_m=ve.wheel_radius_m,
-                      motor_max_torque_nm=ve.motor_max_torque_nm, pv_area_m2=ve.pv_area_m2,
-                      battery_kwh=ve.battery_kwh)
+    """What the team knows about its car (``Scenario.team_car``; the tests' rule too)."""
+    return TwinConfig(**scenario.team_car())  # type: ignore[attr-defined]
 
 
 def replay(name: str, duration_s: float) -> dict:

@@ -156,6 +156,17 @@ class Scenario:
     run: RunConfig = RunConfig()
     plant: PlantConfig = PlantConfig()
 
+    def team_car(self) -> dict[str, float]:
+        """The car as its team knows it, as ``[twin.car]`` values: the datasheet and scale
+        figures of ``[vehicle]`` (mass, aero, wheel, motor, array, pack). Never the
+        ``[plant]`` truth, nor this surface's rolling coefficient or the auxiliary load:
+        the twin keeps its defaults for those and learns them while driving."""
+        ve = self.vehicle
+        return {"mass_kg": ve.mass_kg, "cd": ve.cd, "frontal_area_m2": ve.frontal_area_m2,
+                "wheel_radius_m": ve.wheel_radius_m,
+                "motor_max_torque_nm": ve.motor_max_torque_nm,
+                "pv_area_m2": ve.pv_area_m2, "battery_kwh": ve.battery_kwh}
+
 
 _SECTION_TYPES: dict[str, type] = {
     "track": TrackConfig, "vehicle": VehicleConfig, "weather": WeatherConfig,

@@ -79,6 +79,7 @@ def run_demo(plan: DemoPlan, out: Any = None) -> tuple[int, dict[str, Any]]:
     """Run the whole stack for ``plan``; print status and the table to ``out``; return
     the exit status and the summary."""
     from cloud.storage import compare
+    from firmware_mocks.scenario import load_scenario
     from gateway import config
     from gateway.clock import Clock
     from gateway.runtime import Gateway
@@ -97,7 +98,7 @@ def run_demo(plan: DemoPlan, out: Any = None) -> tuple[int, dict[str, Any]]:
         cloud_port = exits.enter_context(_receiver(root / "cloud", workdir))
         emulator = exits.enter_context(_emulator(plan, epoch, workdir))
         cfg = config.with_overrides(config.default(), **_demo_overrides(
-            emulator.ports, cloud_port, plan.speedup))
+            emulator.ports, cloud_port, plan.speedup, load_scenario(plan.scenario)))
         gw = Gateway(cfg, clock, root / "car")
         gw.start()
         late_s = clock.elapsed_s()
@@ -121,14 +122,18 @@ def run_demo(plan: DemoPlan, out: Any = None) -> tuple[int, dict[str, Any]]:
     return (0 if ok else 1), summary
 
 
-def _demo_overrides(ports: Mapping[str, str], cloud_port: int, speedup: float
-                    ) -> dict[str, Any]:
+def _demo_overrides(ports: Mapping[str, str], cloud_port: int, speedup: float,
+                    scenario: Any) -> dict[str, Any]:
     from gateway.cli import _port_overrides
+    from gateway.config import ParamMap
 
     out: dict[str, Any] = {}
     for device, path in ports.items():
         out.update(_port_overrides(device, path, mock=True))
     out["uplink.host"], out["uplink.port"] = "127.0.0.1", cloud_port
+    # The twin knows the scenario's car as its team would (mass, aero, array, pack),
+    # not the plant's hidden truth: a heavy car's twin must not think it weighs 600 kg.
+    out["twin.car"] = ParamMap(tuple(scenario.team_car().items()))
     # A stall is seconds of device silence on the clock's axis; host scheduling jitter
     # (a fraction of a wall second) is multiplied by the speedup on that axis.
     out["devices.can.stall_s"] = max(2.0, STALL_WALL_S * speedup)

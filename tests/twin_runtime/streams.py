@@ -16,15 +16,8 @@ LUX_CLIP = 65535.0
 
 
 def config_for(scenario: object) -> TwinConfig:
-    """The twin's config from what the team knows of its car: the datasheet and scale
-    figures of the scenario's [vehicle] section (mass, aero, wheel, array, pack). Not the
-    rolling coefficient of this surface nor the auxiliary load: those the twin keeps at
-    its defaults and learns while driving."""
-    ve = scenario.vehicle  # type: ignore[attr-defined]
-    return TwinConfig(mass_kg=ve.mass_kg, cd=ve.cd, frontal_area_m2=ve.frontal_area_m2,
-                      wheel_radius_m=ve.wheel_radius_m,
-                      motor_max_torque_nm=ve.motor_max_torque_nm,
-                      pv_area_m2=ve.pv_area_m2, battery_kwh=ve.battery_kwh)
+    """The twin's config from what the team knows of its car (``Scenario.team_car``)."""
+    return TwinConfig(**scenario.team_car())  # type: ignore[attr-defined]
 
 
 def _sampled(plant: object, duration_s: float, seed: int) -> Iterator[Record]:
