@@ -7,6 +7,7 @@ health record, then the bus drains and the logger seals its open segment.
 
 from __future__ import annotations
 
+import json
 import logging
 import threading
 from dataclasses import dataclass, field
@@ -21,6 +22,7 @@ from gateway.log_repair import RepairReport, recover_torn
 from gateway.mcap_log import McapSink, new_session_id
 from gateway.record import Record
 from gateway.retention import Retention
+from gateway.twin_sink import TWIN_CAR_METADATA
 
 log = logging.getLogger(__name__)
 
@@ -139,8 +141,7 @@ class Gateway:
             fsync_interval_s=lc.fsync_interval_s, compression=lc.compression,
             attachments=attachments, retention=retention,
             on_durable=self._on_durable,
-            metadata={"config_hash": self.config.config_hash, "config_source":
-                      self.config.source})
+            metadata=self._segment_metadata())
         self.bus.add_sink(self.logger)
         if twin_model is not None:
             self.twin = self._build_twin(twin_model)
@@ -234,6 +235,17 @@ class Gateway:
         """Publish one ``/gateway/health`` record now."""
         t = self.clock.now_ns()
         self.bus.publish(Record("/gateway/health", t, self.health(), t))
+
+    def _segment_metadata(self) -> dict[str, str]:
+        """What each segment says of the car beside the clock: the config's hash and
+        source, and the twin's ``[twin.car]`` as JSON (``twin replay`` steps its twin
+        with it, so a replay is the live twin's run whatever car file was used)."""
+        meta = {"config_hash": self.config.config_hash,
+                "config_source": self.config.source}
+        if self.config.twin.enabled:
+            meta[TWIN_CAR_METADATA] = json.dumps(self.config.twin.car.as_dict(),
+                                                 sort_keys=True, separators=(",", ":"))
+        return meta
 
     def _load_twin_model(self) -> Any:
         from gateway.twin_sink import load_twin_model

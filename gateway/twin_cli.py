@@ -13,7 +13,7 @@ import argparse
 import json
 import sys
 import time
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -38,7 +38,7 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
                        "car, and prints measured vs twin energy: over the whole log and from "
                        f"{AFTER_S:.0f} s after its start.")
     p.add_argument("paths", nargs="+", type=Path, metavar="LOG")
-    _common(p)
+    _common(p, "the [twin.car] the gateway recorded in the log, else built-in")
     p.set_defaults(func=run_replay)
     p = sub.add_parser("simulate", help="the twin forward on a scenario's conditions",
                        description="Runs the twin forward (PI driver, load, motor, PV, "
@@ -50,7 +50,7 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
                    help="simulated seconds (default: the scenario's)")
     p.add_argument("--no-plant", action="store_true",
                    help="skip running the plant for its truth (faster)")
-    _common(p)
+    _common(p, "the team's figures of the scenario's [vehicle]: mass, aero, array, pack")
     p.set_defaults(func=run_simulate)
     p = sub.add_parser("fit", help="fit the twin's data-driven parts from logged drives",
                        description="Fits the SVR battery-voltage model (the paper's inputs "
@@ -65,14 +65,16 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
                    help="the motor's torque constant (datasheet K_t on RMS phase current): "
                    "with it the efficiency map is fitted from the logged phase current")
     p.add_argument("-c", "--config", metavar="CAR.toml",
-                   help="car file whose [twin.car] describes the car (road-load seeds)")
+                   help="car file whose [twin.car] describes the car (road-load seeds; "
+                   "default: the [twin.car] the gateway recorded in the log, else built-in)")
     p.add_argument("--json", type=Path, metavar="FILE", help="write the fit metrics here")
     p.set_defaults(func=run_fit)
 
 
-def _common(p: argparse.ArgumentParser) -> None:
+def _common(p: argparse.ArgumentParser, car_default: str) -> None:
     p.add_argument("-c", "--config", metavar="CAR.toml",
-                   help="car file whose [twin] section describes the car (default: built-in)")
+                   help=f"car file whose [twin] section describes the car (default: "
+                   f"{car_default})")
     p.add_argument("--model", type=Path, metavar="MODEL",
                    help="twin model file (default: the car file's [twin] model, else built-in)")
     p.add_argument("--json", type=Path, metavar="FILE", help="also write the result as JSON")
@@ -83,14 +85,52 @@ def _fail(command: str, message: str) -> int:
     return EXIT_BAD_INPUT
 
 
-def _twin(args: argparse.Namespace) -> Any:
-    from gateway import config
-    from gateway.twin_sink import load_twin_model, twin_config
+def _twin(args: argparse.Namespace, car: Mapping[str, Any] | None = None,
+          car_source: str = "") -> Any:
+    """(Twin, model, car config): the car file's ``[twin.car]`` and model, or ``car``
+    (from ``car_source``) when no car file was given."""
+    from gateway.twin_sink import load_twin_model
     from twin_runtime.twin import Twin
 
-    cfg = config.load(args.config)
+    twin_cfg, cfg = _car(args.config, car, car_source)
     model = load_twin_model(args.model or cfg.twin.model, "" if args.model else cfg.source)
-    return Twin(twin_config(cfg), model), model, cfg
+    return Twin(twin_cfg, model), model, cfg
+
+
+def _car(config_path: str | None, car: Mapping[str, Any] | None, car_source: str
+         ) -> tuple[Any, Any]:
+    """(TwinConfig, CarConfig): from the car file, or from ``car`` when there is none."""
+    from gateway import config
+    from gateway.twin_sink import twin_config
+    from twin_runtime.twin import TwinConfig
+
+    cfg = config.load(config_path)
+    if config_path is not None or car is None:
+        return twin_config(cfg), cfg
+    try:
+        return TwinConfig.from_mapping(dict(car)), cfg
+    except (ValueError, TypeError) as exc:
+        raise ConfigError(f"{car_source}: [twin.car]: {exc}") from exc
+
+
+def logged_twin_car(path: Path) -> dict[str, Any] | None:
+    """The ``[twin.car]`` the gateway ran its twin with, from a segment's metadata (None
+    for logs written before it was recorded, or with the twin off)."""
+    from gateway.log_reader import segment_info
+    from gateway.mcap_log import SEGMENT_METADATA
+    from gateway.twin_sink import TWIN_CAR_METADATA
+
+    text = segment_info(path).metadata.get(SEGMENT_METADATA, {}).get(TWIN_CAR_METADATA)
+    if text is None:
+        return None
+    try:
+        car = json.loads(text)
+    except ValueError:
+        car = None
+    if not isinstance(car, dict):
+        raise LogError(f"{path}: metadata {SEGMENT_METADATA}.{TWIN_CAR_METADATA} is not a "
+                       f"JSON object: {text[:80]!r}")
+    return car
 
 
 def read_segments(files: Sequence[Path], topics: Iterable[str] | None = None
@@ -202,9 +242,12 @@ def run_replay(args: argparse.Namespace) -> int:
     """``sungate twin replay LOG...``."""
     try:
         files = _files(args.paths)
-        twin, model, _ = _twin(args)
+        car = logged_twin_car(files[0]) if files and args.config is None else None
+        twin, model, cfg = _twin(args, car, f"{files[0]} (metadata)" if files else "")
     except (ConfigError, LogError) as exc:
         return _fail("replay", str(exc))
+    car_from = (f"the log's own [twin.car] ({len(car)} values)" if car is not None
+                else f"[twin.car] of {cfg.source}")
     topics = getattr(twin, "input_topics", None) or DEFAULT_INPUT_TOPICS
     t0 = time.monotonic()
     try:
@@ -214,7 +257,9 @@ def run_replay(args: argparse.Namespace) -> int:
     result["wall_s"] = round(time.monotonic() - t0, 3)
     result["files"] = [str(f) for f in files]
     result["model_id"] = str(getattr(model, "model_id", ""))
+    result["twin_car"] = car_from
     e, a = result["energy"], result["after"]
+    print(f"twin car: {car_from}; model {result['model_id'] or 'built-in'}")
     print(_header())
     print(_row("measured (records)", e.get("measured_consumed_kwh"),
                e.get("measured_solar_kwh")))
@@ -239,18 +284,20 @@ def run_simulate(args: argparse.Namespace) -> int:
 
     try:
         scenario = load_scenario(args.scenario)
-        _, model, cfg = _twin(args)
+        twin, model, cfg = _twin(args, scenario.team_car(), scenario.source)
     except ConfigError as exc:
         return _fail("simulate", str(exc))
-    from gateway.twin_sink import twin_config
+    car_from = (f"[twin.car] of {cfg.source}" if args.config is not None
+                else f"the team's figures of the scenario's [vehicle] ({scenario.name})")
 
     duration = args.duration or scenario.run.duration_s
     conditions = forward_conditions(scenario, duration)
     t0 = time.monotonic()
-    res = simulate(conditions, twin_config(cfg), model)
+    res = simulate(conditions, twin.config, model)
     out: dict[str, Any] = {"scenario": args.scenario, "duration_s": duration,
-                           "twin": res.summary(),
+                           "twin": res.summary(), "twin_car": car_from,
                            "twin_wall_s": round(time.monotonic() - t0, 3)}
+    print(f"twin car: {car_from}; model {getattr(model, 'model_id', '') or 'built-in'}")
     print(_header())
     if not args.no_plant:
         from firmware_mocks.plant import VehiclePlant
@@ -300,15 +347,15 @@ def forward_conditions(scenario: Any, duration_s: float) -> Any:
 
 def run_fit(args: argparse.Namespace) -> int:
     """``sungate twin fit LOG... -o MODEL``."""
-    from gateway import config
-    from gateway.twin_sink import load_twin_model, twin_config
+    from gateway.twin_sink import load_twin_model
     from twin_runtime.fit import fit_model
     from twin_runtime.model import save_model
 
     try:
         files = _files(args.paths)
         base = load_twin_model(args.base) if args.base else None
-        car = twin_config(config.load(args.config))
+        logged = logged_twin_car(files[0]) if files and args.config is None else None
+        car, _ = _car(args.config, logged, f"{files[0]} (metadata)" if files else "")
     except (ConfigError, LogError) as exc:
         return _fail("fit", str(exc))
     if args.kt is not None and not args.kt > 0:

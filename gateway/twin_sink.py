@@ -31,6 +31,8 @@ log = logging.getLogger(__name__)
 
 MODEL_ATTACHMENT = "twin-model.json"
 MODEL_MEDIA_TYPE = "application/json"
+#: The ``sungate.segment`` metadata key holding the twin's ``[twin.car]`` as JSON.
+TWIN_CAR_METADATA = "twin_car"
 
 
 def twin_config(cfg: CarConfig) -> Any:

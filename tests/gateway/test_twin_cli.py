@@ -182,3 +182,105 @@ def test_a_stream_that_stops_does_not_hold_the_twin_back() -> None:
         sink.handle(Record(topic, t_ns, d))
     energy = [r for r in out if r.topic == "/twin/energy"]
     assert energy and energy[-1].t_ns - plant.start_utc_ns > 100e9  # not stuck at 30 s
+
+
+HEAVY_S = 120.0
+
+
+@pytest.fixture(scope="module")
+def heavy_drive(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Two minutes of the 850 kg car, logged by a gateway whose twin knew that car: the
+    segment metadata carries its [twin.car] (as gateway.runtime writes it)."""
+    from gateway.twin_sink import TWIN_CAR_METADATA
+
+    data = tmp_path_factory.mktemp("heavy")
+    scenario = load_scenario("heavy-wide-track")
+    plant = VehiclePlant(scenario)
+    ft = FakeTime(utc0_ns=plant.start_utc_ns)
+    clock = Clock(monotonic_ns=ft.monotonic_ns, time_ns=ft.time_ns)
+    sink = McapSink(data, "car1", "20261214T020000Z-cd34", clock=clock, fsync=False,
+                    metadata={TWIN_CAR_METADATA: json.dumps(scenario.team_car())})
+    sink.start()
+    for topic, t_ns, d in plant_records(plant, HEAVY_S, seed=5):
+        while clock.now_ns() < t_ns:
+            ft.advance(1.0)
+            sink.tick()
+        sink.handle(Record(topic, t_ns, d))
+    sink.stop()
+    return data / "car1"
+
+
+def test_replay_and_fit_take_the_car_the_log_recorded(
+        capsys: pytest.CaptureFixture[str], heavy_drive: Path, tmp_path: Path) -> None:
+    from twin_runtime.twin import TwinConfig
+
+    out = tmp_path / "replay.json"
+    status, text, err = run(capsys, "replay", str(heavy_drive), "--json", str(out))
+    assert status == 0, err
+    assert "the log's own [twin.car] (7 values)" in text
+    files = sorted(heavy_drive.rglob("seg-*.mcap"))
+    heavy = Twin(TwinConfig(**load_scenario("heavy-wide-track").team_car()))
+    expected = replay(heavy, read_records(files, heavy.input_topics))["energy"]
+    got = json.loads(out.read_text())["energy"]
+    assert got["twin_consumed_kwh"] == pytest.approx(expected["twin_consumed_kwh"], rel=1e-12)
+    # a car file given on the command line wins over the log's
+    car = tmp_path / "car.toml"
+    car.write_text("[twin.car]\nmass_kg = 300\n")
+    status, text, err = run(capsys, "replay", str(heavy_drive), "-c", str(car), "--json",
+                            str(out))
+    assert status == 0, err
+    assert f"[twin.car] of {car}" in text
+    assert json.loads(out.read_text())["energy"]["twin_consumed_kwh"] != pytest.approx(
+        expected["twin_consumed_kwh"], rel=1e-3)
+    status, _, err = run(capsys, "fit", str(heavy_drive), "-o", str(tmp_path / "m.json"))
+    assert status == 0, err
+
+
+def test_a_bad_recorded_car_is_exit_2_naming_the_file(capsys: pytest.CaptureFixture[str],
+                                                      tmp_path: Path) -> None:
+    from gateway.twin_sink import TWIN_CAR_METADATA
+
+    for meta, says in (("[1, 2]", "not a JSON object"), ('{"mass_kg": -5}', "mass_kg")):
+        data = tmp_path / f"d{len(meta)}"
+        sink = McapSink(data, "car1", "20261214T020000Z-ef56", clock=Clock(), fsync=False,
+                        metadata={TWIN_CAR_METADATA: meta})
+        sink.start()
+        sink.handle(Record("/power/bus", Clock().now_ns(), {"voltage_v": 96.0,
+                                                            "current_a": 1.0,
+                                                            "power_w": 96.0}))
+        sink.stop()
+        status, _, err = run(capsys, "replay", str(data))
+        assert status == 2 and "seg-000001.mcap" in err and says in err, err
+
+
+def test_simulate_takes_the_scenario_car_unless_a_car_file_is_given(
+        capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    out = tmp_path / "sim.json"
+    args = ("simulate", "--scenario", "heavy-wide-track", "--duration", "120", "--no-plant",
+            "--json", str(out))
+    status, text, err = run(capsys, *args)
+    assert status == 0, err
+    assert "scenario's [vehicle] (heavy-wide-track)" in text
+    heavy = json.loads(out.read_text())["twin"]["consumed_kwh"]
+    status, text, err = run(capsys, *args, "-c", "/dev/null")  # the built-in 600 kg car
+    assert status == 0, err
+    assert "[twin.car] of /dev/null" in text
+    assert json.loads(out.read_text())["twin"]["consumed_kwh"] != pytest.approx(heavy, rel=0.1)
+
+
+def test_the_gateway_records_its_twin_car_in_every_segment(tmp_path: Path) -> None:
+    from gateway import config
+    from gateway.runtime import Gateway
+    from gateway.twin_cli import logged_twin_car
+
+    no_devices = "\n".join(f"[devices.{d}]\nenabled = false" for d in
+                           ("wtgahrs1", "nmea", "can", "daq"))
+    for twin, expected in (("[twin.car]\nmass_kg = 850\ncd = 0.2\n",
+                            {"mass_kg": 850, "cd": 0.2}),
+                           ("[twin]\nenabled = false\n", None)):
+        car_dir = tmp_path / str(expected is None)
+        gw = Gateway(config.parse(f"{no_devices}\n{twin}", "car.toml"), Clock(), car_dir)
+        gw.start()
+        gw.stop()
+        segments = sorted(car_dir.rglob("seg-*.mcap"))
+        assert segments and all(logged_twin_car(s) == expected for s in segments)

@@ -9,7 +9,9 @@ from pathlib import Path
 
 import pytest
 
+from firmware_mocks.scenario import load_scenario
 from gateway.log_reader import iter_messages
+from gateway.twin_cli import logged_twin_car
 from tests.integration.conftest import Procs
 
 pytestmark = pytest.mark.integration
@@ -68,6 +70,14 @@ def test_short_demo_summary_matches_the_logs(procs: Procs, tmp_path: Path) -> No
     # The plant's truth over the same window.
     assert s["plant"]["consumed_kwh"] == pytest.approx(consumed, rel=0.03)
     assert s["plant"]["solar_kwh"] == pytest.approx(solar, rel=0.03)
+    # The twin knew the scenario's car as its team does; replay can take it from the log.
+    team = load_scenario("paper-track-40kmh").team_car()
+    assert all(logged_twin_car(p) == team for p in segments)
+    # One clock: CAN records (slcan adapter stamps mapped onto the host clock) line up
+    # with the GPS's. At 15x, a CAN record stamped at its batch's read time was ~0.4 s
+    # (simulated) late; aligned they are within a few tens of ms.
+    assert abs(_lag_s(segments, ("/motor/state", "speed_m_s"),
+                      ("/gps/velocity", "speed_m_s"))) < 0.15
 
 
 def test_demo_refuses_an_unknown_scenario(procs: Procs, tmp_path: Path) -> None:
@@ -75,3 +85,21 @@ def test_demo_refuses_an_unknown_scenario(procs: Procs, tmp_path: Path) -> None:
                     timeout=60)
     assert res.returncode == 2
     assert "no-such-scenario" in res.stderr and res.stderr.count("\n") <= 2
+
+
+def _lag_s(segments: list[Path], late: tuple[str, str], ref: tuple[str, str]) -> float:
+    """How late ``late`` is stamped against ``ref`` (s): the shift that best matches
+    the two series (least squares, 10 ms steps over ±1.5 s)."""
+    import numpy as np
+
+    def series(topic: str, field: str) -> np.ndarray:
+        return np.array(sorted((m.publish_time_ns / 1e9, m.data[field]) for p in segments
+                               for m in iter_messages(p, select=lambda t, _a, _b: t == topic)
+                               if m.data.get(field) is not None))
+
+    a, b = series(*late), series(*ref)
+    keep = (b[:, 0] > b[0, 0] + 2) & (b[:, 0] < b[-1, 0] - 2)
+    shifts = np.arange(-1.5, 1.5001, 0.01)
+    errors = [np.mean((np.interp(b[keep, 0] + s, a[:, 0], a[:, 1]) - b[keep, 1]) ** 2)
+              for s in shifts]
+    return float(shifts[int(np.argmin(errors))])
