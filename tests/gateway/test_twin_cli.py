@@ -29,22 +29,28 @@ def run(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str, str]:
     return run_subcommand(configure_parser, "sungate twin", capsys, *argv)
 
 
-@pytest.fixture(scope="module")
-def drive(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """Ten minutes of the paper run, as the gateway would have logged its records."""
-    data = tmp_path_factory.mktemp("data")
-    plant = VehiclePlant(load_scenario("paper-track-40kmh"))
+def _log_drive(data: Path, scenario: str, seconds: float,
+               metadata: dict[str, str] | None = None) -> Path:
+    """``seconds`` of a scenario's records, logged as the gateway's McapSink would."""
+    plant = VehiclePlant(load_scenario(scenario))
     ft = FakeTime(utc0_ns=plant.start_utc_ns)
     clock = Clock(monotonic_ns=ft.monotonic_ns, time_ns=ft.time_ns)
-    sink = McapSink(data, "car1", "20261213T201500Z-ab12", clock=clock, fsync=False)
+    sink = McapSink(data, "car1", "20261213T201500Z-ab12", clock=clock, fsync=False,
+                    metadata=metadata or {})
     sink.start()
-    for topic, t_ns, d in plant_records(plant, DRIVE_S, seed=5):
+    for topic, t_ns, d in plant_records(plant, seconds, seed=5):
         while clock.now_ns() < t_ns:
             ft.advance(1.0)
             sink.tick()
         sink.handle(Record(topic, t_ns, d))
     sink.stop()
     return data / "car1"
+
+
+@pytest.fixture(scope="module")
+def drive(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Ten minutes of the paper run, as the gateway would have logged its records."""
+    return _log_drive(tmp_path_factory.mktemp("data"), "paper-track-40kmh", DRIVE_S)
 
 
 def test_replay_prints_measured_vs_twin_and_writes_json(
@@ -193,21 +199,9 @@ def heavy_drive(tmp_path_factory: pytest.TempPathFactory) -> Path:
     segment metadata carries its [twin.car] (as gateway.runtime writes it)."""
     from gateway.twin_sink import TWIN_CAR_METADATA
 
-    data = tmp_path_factory.mktemp("heavy")
-    scenario = load_scenario("heavy-wide-track")
-    plant = VehiclePlant(scenario)
-    ft = FakeTime(utc0_ns=plant.start_utc_ns)
-    clock = Clock(monotonic_ns=ft.monotonic_ns, time_ns=ft.time_ns)
-    sink = McapSink(data, "car1", "20261214T020000Z-cd34", clock=clock, fsync=False,
-                    metadata={TWIN_CAR_METADATA: json.dumps(scenario.team_car())})
-    sink.start()
-    for topic, t_ns, d in plant_records(plant, HEAVY_S, seed=5):
-        while clock.now_ns() < t_ns:
-            ft.advance(1.0)
-            sink.tick()
-        sink.handle(Record(topic, t_ns, d))
-    sink.stop()
-    return data / "car1"
+    car = load_scenario("heavy-wide-track").team_car()
+    return _log_drive(tmp_path_factory.mktemp("heavy"), "heavy-wide-track", HEAVY_S,
+                      {TWIN_CAR_METADATA: json.dumps(car)})
 
 
 def test_replay_and_fit_take_the_car_the_log_recorded(
