@@ -68,6 +68,13 @@ class _Acc:
             return m
         return self.last
 
+    def take_fresh(self) -> float | None:
+        """Mean over the interval, None when it had no sample (and reset): for signals
+        that change sign within seconds, where a held value is a guess (acceleration)."""
+        if self.n:
+            return self.take()
+        return None
+
 
 class Twin:
     """The hybrid twin in shadow mode; see :meth:`on_record`.
@@ -281,7 +288,7 @@ class Twin:
         self._distance_m += v * dt
         pitch_deg = self._pitch.take()
         grade = math.radians(pitch_deg) if pitch_deg is not None else self._gps_grade
-        ax = self._accel_x.take()
+        ax = self._accel_x.take_fresh()
         # IMU specific force along x = a + g·sin θ; fall back to the speed derivative
         accel = ax - G_M_S2 * math.sin(grade) if ax is not None else (v - v_prev) / dt
         yaw = self._gyro_z.take()

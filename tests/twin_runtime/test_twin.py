@@ -138,3 +138,17 @@ def test_pack_rescaled_when_first_voltage_is_out_of_range() -> None:
     for rec in synthetic_records(10.0, voltage_v=100.0):
         ok.on_record(*rec)
     assert ok.params()["pack_cells_assumed"] is None
+
+
+def test_gaps_in_the_accelerometer_stream_fall_back_to_the_speed_derivative() -> None:
+    """An interval without an IMU sample takes dv/dt, not the last acceleration held over
+    (which is a guess: a sped-up demo's WIT stream arrives in bunches with gaps of up to
+    2.6 s, and holding took the 850 kg car's twin from +2.9 % to +13.7 %)."""
+    records, _, scenario = scenario_records("heavy-wide-track", 900.0)
+    t0 = records[0][1]
+    gappy = [r for r in records
+             if not (r[0] == "/imu/accel" and ((r[1] - t0) / 1e9) % 7.0 < 2.0)]
+    cfg = config_for(scenario)
+    full = run_twin(records, cfg).energy()["consumed_error_pct"]
+    holed = run_twin(gappy, cfg).energy()["consumed_error_pct"]
+    assert abs(holed - full) < 1.0, (full, holed)  # held accel: 1.4 points off
