@@ -115,7 +115,12 @@ class VehiclePlant:
         keep_s = history_s if history_s is not None else max(sc.run.duration_s + 600, 3600.0)
         self._keep = max(int(keep_s * self.step_hz), 2 * self.chunk)
         self._h: dict[str, np.ndarray] = {}
-        self._grow(int(sc.run.duration_s * self.step_hz) + self.chunk)
+        # Room for the run, but never much more than the kept past: a live plant that
+        # sized its arrays by the scenario's duration (30 min, 40 MB) filled them page by
+        # page and dropped them at each trim, a 20-minute RSS sawtooth of that height.
+        # Trims copy the kept past into arrays of the same size once per quarter of it.
+        self._grow(min(int(sc.run.duration_s * self.step_hz), self._keep + self._keep // 4)
+                   + self.chunk)
         # State carried from chunk to chunk.
         self._st = {"s": 0.0, "v": 0.0, "integ": 0.0, "wander": 0.0, "haze": 0.0,
                     "gust": 0.0, "t_cell": sc.weather.temperature_c, "v_rc": 0.0,
