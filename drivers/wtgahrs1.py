@@ -17,6 +17,7 @@ from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
+from drivers.frame_buffer import FrameBuffer
 from drivers.serial_link import LINK_ERRORS, SerialDriver
 from gateway.clock import Clock
 from gateway.record import Record
@@ -179,7 +180,7 @@ def _codes(fmt: str) -> str:
 
 
 @dataclass
-class WitDecoder:
+class WitDecoder(FrameBuffer):
     """Bytes in, frames out: the sliding-window framer of wtgahrs1.md §4.
 
     After a bad header or checksum exactly one byte is dropped and the scan restarts, so
@@ -190,9 +191,6 @@ class WitDecoder:
     frames: int = 0
     by_type: Counter[int] = field(default_factory=Counter)
     bad_checksums: int = 0
-    skipped_bytes: int = 0
-    _buf: bytearray = field(default_factory=bytearray)
-    _offset: int = 0  # stream offset of _buf[0]
 
     def feed(self, data: bytes) -> list[WitFrame]:
         """Consume ``data``; return every complete valid packet in it, in order."""
@@ -233,19 +231,6 @@ class WitDecoder:
             self._offset += len(buf)
             buf.clear()
         return out
-
-    def flush(self) -> int:
-        """End of input: discard the incomplete tail, return how many bytes it held."""
-        n = len(self._buf)
-        self.skipped_bytes += n
-        self._offset += n
-        self._buf.clear()
-        return n
-
-    @property
-    def buffered(self) -> int:
-        """Bytes waiting for the rest of a packet."""
-        return len(self._buf)
 
     def stats(self) -> dict[str, Any]:
         """Counters in the contract's decode-stats form."""

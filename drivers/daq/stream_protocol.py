@@ -22,6 +22,8 @@ from typing import Any
 
 import numpy as np
 
+from drivers.frame_buffer import FrameBuffer
+
 SYNC = b"\xa5\x5a"
 KIND_DATA, KIND_REPLY, KIND_EVENT = 0x01, 0x02, 0x03
 KIND_NAMES = {KIND_DATA: "data", KIND_REPLY: "reply", KIND_EVENT: "event"}
@@ -191,7 +193,7 @@ _MAX_BODY_BY_KIND = {KIND_DATA: MAX_BODY, KIND_REPLY: MAX_TEXT, KIND_EVENT: MAX_
 
 
 @dataclass
-class StreamDecoder:
+class StreamDecoder(FrameBuffer):
     """Bytes in, frames out; never raises on bad input, counts what it skipped and why.
 
     A candidate frame is accepted only when its header check and its CRC-32 hold; after
@@ -203,9 +205,6 @@ class StreamDecoder:
     frames: int = 0
     by_kind: Counter[str] = field(default_factory=Counter)
     errors: Counter[str] = field(default_factory=Counter)
-    skipped_bytes: int = 0
-    _buf: bytearray = field(default_factory=bytearray)
-    _offset: int = 0  # stream offset of _buf[0]
 
     def feed(self, data: bytes) -> list[Frame]:
         """Consume ``data``; return every complete valid frame in it, in order."""
@@ -271,19 +270,6 @@ class StreamDecoder:
             self.errors["bad_text"] += 1
             return None
         return Reply(text, offset) if kind == KIND_REPLY else Event(text, offset)
-
-    def flush(self) -> int:
-        """End of input: discard the incomplete tail; return how many bytes it held."""
-        n = len(self._buf)
-        self.skipped_bytes += n
-        self._offset += n
-        self._buf.clear()
-        return n
-
-    @property
-    def buffered(self) -> int:
-        """Bytes waiting for the rest of a frame."""
-        return len(self._buf)
 
     def stats(self) -> dict[str, Any]:
         """Counters in the contract's decode-stats form."""
