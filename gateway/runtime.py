@@ -243,8 +243,9 @@ class Gateway:
         meta = {"config_hash": self.config.config_hash,
                 "config_source": self.config.source}
         if self.config.twin.enabled:
-            meta[TWIN_CAR_METADATA] = json.dumps(self.config.twin.car.as_dict(),
-                                                 sort_keys=True, separators=(",", ":"))
+            meta[TWIN_CAR_METADATA] = json.dumps(  # (a TOML date would fail the twin
+                self.config.twin.car.as_dict(), sort_keys=True,  # later, by name)
+                separators=(",", ":"), default=str)
         return meta
 
     def _load_twin_model(self) -> Any:
