@@ -640,6 +640,10 @@ class Wtgahrs1Settings:
     save: bool = True
 
 
+#: Host seconds of silence that may be scheduling rather than the device (see stall_s).
+HOST_PAUSE_S = 0.25
+
+
 class Wtgahrs1Driver(SerialDriver):
     """WTGAHRS1 over pyserial: probe the baud, configure, publish one record set per cycle."""
 
@@ -733,8 +737,10 @@ class Wtgahrs1Driver(SerialDriver):
 
     @property
     def stall_s(self) -> float:
-        """Silence longer than this is a stall: max(1 s, 5 output periods)."""
-        return max(1.0, 5.0 / self.expected_rate_hz)
+        """Silence longer than this is a stall: max(1 s, 5 output periods), and at least
+        :data:`HOST_PAUSE_S` of host time on a sped-up clock (at 30x a 33 ms scheduling
+        pause of the emulator or this reader is a second of the clock's time)."""
+        return max(1.0, 5.0 / self.expected_rate_hz, HOST_PAUSE_S * self.clock.speedup)
 
     def _since_valid_s(self, t_ns: int) -> float:
         if self._last_valid_ns is None:

@@ -178,3 +178,14 @@ def test_baud_changed_under_the_driver_is_found_again(rig):
     n = len(records)
     assert wait_for(lambda: len(records) > n + 20)
     assert drv.health()["errors_by_kind"]["lost_sync"] == 1
+
+
+def test_a_stall_on_a_sped_up_clock_allows_for_host_pauses(tmp_path):
+    """At 30x a 33 ms pause of the host is a second of the clock's time: not a stall."""
+    for speedup, expected in ((1.0, 1.0), (2.0, 1.0), (30.0, 7.5)):
+        drv = Wtgahrs1Driver(str(tmp_path / "none"), 115200, lambda r: None,
+                             Clock(speedup=speedup), expected_rate_hz=10.0)
+        assert drv.stall_s == expected
+    slow = Wtgahrs1Driver(str(tmp_path / "none"), 115200, lambda r: None, Clock(),
+                          expected_rate_hz=1.0)
+    assert slow.stall_s == 5.0  # five output periods
