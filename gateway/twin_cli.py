@@ -101,16 +101,12 @@ def _car(config_path: str | None, car: Mapping[str, Any] | None, car_source: str
          ) -> tuple[Any, Any]:
     """(TwinConfig, CarConfig): from the car file, or from ``car`` when there is none."""
     from gateway import config
-    from gateway.twin_sink import twin_config
-    from twin_runtime.twin import TwinConfig
+    from gateway.twin_sink import twin_config, twin_config_from
 
     cfg = config.load(config_path)
     if config_path is not None or car is None:
         return twin_config(cfg), cfg
-    try:
-        return TwinConfig.from_mapping(dict(car)), cfg
-    except (ValueError, TypeError) as exc:
-        raise ConfigError(f"{car_source}: [twin.car]: {exc}") from exc
+    return twin_config_from(car, car_source), cfg
 
 
 def logged_twin_car(path: Path) -> dict[str, Any] | None:

@@ -19,7 +19,7 @@ import heapq
 import itertools
 import logging
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -37,12 +37,18 @@ TWIN_CAR_METADATA = "twin_car"
 
 def twin_config(cfg: CarConfig) -> Any:
     """The car file's ``[twin.car]`` as a ``twin_runtime`` TwinConfig (errors name the file)."""
+    return twin_config_from(cfg.twin.car.as_dict(), cfg.source)
+
+
+def twin_config_from(car: Mapping[str, Any], source: str) -> Any:
+    """``[twin.car]`` values (from a car file, a log's metadata, a scenario) as a
+    TwinConfig; a ConfigError naming ``source`` when they are wrong."""
     from twin_runtime.twin import TwinConfig
 
     try:
-        return TwinConfig.from_mapping(cfg.twin.car.as_dict())
+        return TwinConfig.from_mapping(dict(car))
     except (ValueError, TypeError) as exc:
-        raise ConfigError(f"{cfg.source}: [twin.car]: {exc}") from exc
+        raise ConfigError(f"{source}: [twin.car]: {exc}") from exc
 
 
 def load_twin_model(path: str | Path | None, source: str = "") -> Any:
