@@ -4,7 +4,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-test
 
-.PHONY: venv demo test soak bench lint clean
+.PHONY: venv demo test check soak bench lint clean
 
 $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -19,6 +19,10 @@ demo: $(STAMP)
 test: $(STAMP)
 	$(PY) -m pytest -q -m "not soak"
 
+# The fast loop: unit tests only (no integration, no soak).
+check: $(STAMP)
+	$(PY) -m pytest -q -m "not soak and not integration"
+
 soak: $(STAMP)
 	$(PY) -m pytest -q -m soak
 
@@ -27,6 +31,8 @@ bench: $(STAMP)
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
+	$(VENV)/bin/lint-imports
+	$(VENV)/bin/mypy
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache .ruff_cache

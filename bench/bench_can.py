@@ -42,10 +42,10 @@ from drivers.can_frame import CanFrame, to_message
 from drivers.motor_can import CanSettings, MotorCanDriver
 from firmware_mocks.trajectory import TrackTrajectory
 from firmware_mocks.wavesculptor22 import Ws22Device
-from gateway.bus import Bus
-from gateway.clock import Clock
-from gateway.mcap_log import McapSink
-from gateway.record import Record
+from gateway.core.bus import Bus
+from gateway.core.clock import Clock
+from gateway.core.record import Record
+from gateway.mcaplog.sink import McapSink
 
 TARGET_FPS = 2000
 BURST_S = 0.002  # frames go out in ~4-frame bursts, as from a USB adapter

@@ -33,14 +33,14 @@ from drivers.daq.api import (
     volts_from_counts,
 )
 from drivers.daq.driver import DaqDriver, DaqSettings
+from drivers.daq.sensors import reference_channels
 from drivers.daq.stream_protocol import DataBlock, StreamDecoder
-from drivers.sensors import reference_channels
 from firmware_mocks.faults import FaultSchedule
 from firmware_mocks.pty_link import PtyPort
 from firmware_mocks.trajectory import TrackTrajectory
 from firmware_mocks.usb2000 import BoardSettings, PlantSource, Usb2000Board, Usb2000Emulator
-from gateway.clock import Clock
-from gateway.record import dumps_data
+from gateway.core.clock import Clock
+from gateway.core.record import dumps_data
 
 READ = 4096
 

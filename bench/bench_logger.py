@@ -24,10 +24,10 @@ from pathlib import Path
 from drivers import wtgahrs1 as wit
 from firmware_mocks.trajectory import TrackTrajectory
 from firmware_mocks.wtgahrs1 import Wtgahrs1Device
-from gateway.clock import Clock
-from gateway.log_reader import iter_messages
-from gateway.mcap_log import McapSink
-from gateway.record import Record
+from gateway.core.clock import Clock
+from gateway.core.record import Record
+from gateway.mcaplog.reader import iter_messages
+from gateway.mcaplog.sink import McapSink
 
 T0 = 1_800_000_000_000_000_000
 

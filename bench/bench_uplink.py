@@ -38,7 +38,7 @@ import zstandard
 
 from cloud import storage
 from cloud.receiver import ReceiverConfig, ReceiverThread
-from gateway.mcap_log import SegmentState
+from gateway.mcaplog.sink import SegmentState
 from gateway.uplink.client import UplinkClient, UplinkSettings
 
 VEHICLE = "bench-car"

@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from cloud.catalog import Catalog, QueuedCommand
-from gateway.errors import ConfigError
+from gateway.core.errors import ConfigError
 from gateway.uplink.protocol import check_id
 
 KINDS = ("ping", "set_config", "show_prompt", "reload_twin", "twin-model")

@@ -30,7 +30,7 @@ import zstandard
 
 from cloud.catalog import Catalog
 from cloud.storage import LimitError, OffsetError, VehicleStore
-from gateway.errors import ConfigError, ProtocolError
+from gateway.core.errors import ConfigError, ProtocolError
 from gateway.uplink import protocol as p
 from gateway.uplink.stream import is_loopback, read_frame
 

@@ -17,7 +17,7 @@ import logging
 import os
 from pathlib import Path
 
-from gateway.errors import ProtocolError
+from gateway.core.errors import ProtocolError
 from gateway.uplink.protocol import check_id, check_segment
 
 log = logging.getLogger(__name__)

@@ -26,8 +26,8 @@ from cantools.database.can import Database, Message
 from cantools.database.conversion import IdentityConversion
 
 from drivers.can_frame import CanFrame, error_kinds
-from gateway.errors import ConfigError
-from gateway.record import Record
+from gateway.core.errors import ConfigError
+from gateway.core.record import Record
 
 log = logging.getLogger(__name__)
 

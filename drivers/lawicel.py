@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from drivers.can_frame import MAX_DLC, CanFrame
-from gateway.errors import ProtocolError
+from gateway.core.errors import ProtocolError
 
 CR = b"\r"
 BEL = b"\a"

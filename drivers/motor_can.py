@@ -29,7 +29,6 @@ import can
 from cantools.database.can import Database
 
 from drivers import lawicel
-from drivers.backoff import Backoff
 from drivers.can_dbc import (
     MOTOR_STATE_FIELDS,
     PRESETS,
@@ -46,9 +45,10 @@ from drivers.can_dbc import (
 )
 from drivers.can_frame import CanFrame, error_kinds, from_message, to_message
 from drivers.counters import DeviceCounters
-from gateway.clock import Clock
-from gateway.errors import ConfigError, DecodeError
-from gateway.record import Record
+from gateway.core.backoff import Backoff
+from gateway.core.clock import Clock
+from gateway.core.errors import ConfigError, DecodeError
+from gateway.core.record import Record
 
 log = logging.getLogger(__name__)
 

@@ -23,8 +23,8 @@ from typing import Any
 import pynmea2
 
 from drivers.serial_link import Publish, SerialDriver
-from gateway.clock import Clock
-from gateway.record import Record
+from gateway.core.clock import Clock
+from gateway.core.record import Record
 
 log = logging.getLogger(__name__)
 

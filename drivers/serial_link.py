@@ -14,10 +14,10 @@ from collections.abc import Callable
 
 import serial
 
-from drivers.backoff import Backoff
 from drivers.counters import DeviceCounters
-from gateway.clock import Clock
-from gateway.record import Record
+from gateway.core.backoff import Backoff
+from gateway.core.clock import Clock
+from gateway.core.record import Record
 
 log = logging.getLogger(__name__)
 

@@ -19,8 +19,8 @@ from typing import Any
 
 from drivers.frame_buffer import FrameBuffer
 from drivers.serial_link import LINK_ERRORS, SerialDriver
-from gateway.clock import Clock
-from gateway.record import Record
+from gateway.core.clock import Clock
+from gateway.core.record import Record
 
 log = logging.getLogger(__name__)
 

@@ -34,7 +34,7 @@ from drivers.can_frame import (
 )
 from firmware_mocks.faults import FaultSchedule
 from firmware_mocks.plant_interface import Plant
-from gateway.clock import Clock
+from gateway.core.clock import Clock
 
 log = logging.getLogger(__name__)
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import random
 from dataclasses import dataclass
 
-from gateway.errors import ConfigError
+from gateway.core.errors import ConfigError
 
 KINDS = ("corrupt", "stall", "unplug", "error_frames", "bus_off",
          "drop_blocks", "bad_crc", "overrun")  # the last three: the DAQ's data blocks

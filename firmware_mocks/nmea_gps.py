@@ -25,8 +25,8 @@ from firmware_mocks.faults import FaultSchedule
 from firmware_mocks.plant_interface import KinematicState, Plant
 from firmware_mocks.pty_link import PtyPort
 from firmware_mocks.serial_emulator import SerialEmulator
-from gateway.clock import Clock
-from gateway.errors import ConfigError
+from gateway.core.clock import Clock
+from gateway.core.errors import ConfigError
 
 log = logging.getLogger(__name__)
 

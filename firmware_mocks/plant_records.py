@@ -1,7 +1,7 @@
 """The gateway's records straight from the plant, without ptys: for twin tests and benches.
 
 Yields ``(topic, t_ns, data)`` in time order with the fields of CONTRACT.md /
-gateway/topics.py. The DAQ topics (``/power/*``, ``/env/*``) are built like the DAQ
+gateway/core/topics.py. The DAQ topics (``/power/*``, ``/env/*``) are built like the DAQ
 driver builds them (drivers/daq/records.py): each sensor saturates at its range
 (Table 3: current 0–50 A, light 0–65 535 lux, ...), values are window means stamped at
 the window's centre, power is U·I per step before averaging, irradiance is lux / 120

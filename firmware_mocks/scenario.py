@@ -16,8 +16,11 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from gateway.errors import ConfigError
+from gateway.core.errors import ConfigError
 
+# Section 4.2 of the paper (30 min at 40 km/h on the 400 m track), kWh (consumed, solar):
+# what paper-track-40kmh reproduces.
+PAPER_RESULTS = {"measured": (1.063, 0.325), "simulated": (1.008, 0.323)}
 SECTIONS = ("track", "vehicle", "weather", "driver", "run", "plant")
 
 

@@ -9,7 +9,7 @@ import threading
 from firmware_mocks.faults import FaultSchedule
 from firmware_mocks.plant_interface import Plant
 from firmware_mocks.pty_link import PtyPort
-from gateway.clock import Clock
+from gateway.core.clock import Clock
 
 log = logging.getLogger(__name__)
 

@@ -13,10 +13,10 @@ from firmware_mocks.plant_interface import Plant
 from firmware_mocks.pty_link import PtyPort
 from firmware_mocks.serial_emulator import SerialEmulator
 from firmware_mocks.wtgahrs1 import FactorySettings, Wtgahrs1Device, Wtgahrs1Emulator
-from gateway.clock import Clock
+from gateway.core.clock import Clock
 
 if TYPE_CHECKING:
-    from drivers.sensors import ChannelMap
+    from drivers.daq.sensors import ChannelMap
 
 log = logging.getLogger(__name__)
 

@@ -24,6 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from drivers.daq.api import MODES, RANGES, ScanChannel, counts_from_volts, limits_arrays
+from drivers.daq.sensors import ChannelMap, reference_channels
 from drivers.daq.stream_protocol import (
     KIND_DATA,
     LineDecoder,
@@ -34,12 +35,11 @@ from drivers.daq.stream_protocol import (
     nak,
     parse_command,
 )
-from drivers.sensors import ChannelMap, reference_channels
 from firmware_mocks.faults import Fault, FaultSchedule
 from firmware_mocks.plant_interface import EnvironmentState, Plant, PowerState
 from firmware_mocks.pty_link import PtyPort
 from firmware_mocks.serial_emulator import SerialEmulator
-from gateway.clock import Clock
+from gateway.core.clock import Clock
 
 log = logging.getLogger(__name__)
 

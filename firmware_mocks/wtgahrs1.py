@@ -20,7 +20,7 @@ from firmware_mocks.faults import FaultSchedule
 from firmware_mocks.plant_interface import KinematicState, Plant
 from firmware_mocks.pty_link import PtyPort
 from firmware_mocks.serial_emulator import SerialEmulator
-from gateway.clock import Clock
+from gateway.core.clock import Clock
 
 log = logging.getLogger(__name__)
 

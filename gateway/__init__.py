@@ -1,1 +1,1 @@
-"""sungate gateway: records, topics, clock, bus, config, logger, runtime and CLI."""
+"""sungate gateway, by layer: core (foundation), mcaplog, uplink, runtime, cli (top)."""

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from gateway.clock import NS_PER_S, Clock
+from gateway.core.clock import NS_PER_S, Clock
 
 UTC0 = 1_797_192_900 * NS_PER_S  # 2026-12-13T20:15:00Z
 

@@ -25,7 +25,7 @@ from drivers.daq.api import (
     ScanStart,
     ScanStatus,
 )
-from gateway.errors import ConfigError
+from gateway.core.errors import ConfigError
 
 BACKENDS: Mapping[str, tuple[str, str]] = MappingProxyType({
     "stream": ("drivers.daq.stream", "StreamBackend"),

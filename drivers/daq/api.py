@@ -17,7 +17,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from gateway.errors import DeviceError
+from gateway.core.errors import DeviceError
 
 #: Named input ranges (low, high) in volts, shared by every backend.
 RANGES: Mapping[str, tuple[float, float]] = MappingProxyType({

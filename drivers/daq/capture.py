@@ -16,9 +16,9 @@ from typing import Any
 
 from drivers.daq.api import Block, ScanChannel, limits_arrays, volts_from_counts
 from drivers.daq.records import RecordBuilder
+from drivers.daq.sensors import Channel, ChannelMap, Linear, reference_channels
 from drivers.daq.stream_protocol import DataBlock, Event, Reply, StreamDecoder
-from drivers.sensors import Channel, ChannelMap, Linear, reference_channels
-from gateway.record import Record
+from gateway.core.record import Record
 
 _QUEUE_REPLY = re.compile(r"AIQUEUE\{(\d+)\}:(CHAN|RANGE|CHMODE)=(\S+)")
 

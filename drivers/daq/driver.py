@@ -2,7 +2,7 @@
 
 It opens the configured backend, starts a continuous scan, reads blocks about ten times
 a second, places every scan on the gateway clock (``drivers.daq.timing``), converts
-volts to engineering units (``drivers.sensors``) and publishes ``/daq/volts`` plus the
+volts to engineering units (``drivers.daq.sensors``) and publishes ``/daq/volts`` plus the
 engineering topics (``drivers.daq.records``). An overrun, a counter gap, a stall or an
 unplug ends the time segment, is recorded as an event (and published on
 ``/gateway/health`` at once through :attr:`DaqDriver.health_event`), and the scan is
@@ -20,7 +20,6 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from drivers.backoff import Backoff
 from drivers.counters import DeviceCounters
 from drivers.daq import create_backend
 from drivers.daq.api import (
@@ -33,11 +32,12 @@ from drivers.daq.api import (
     ScanConfig,
 )
 from drivers.daq.records import RecordBuilder
+from drivers.daq.sensors import ChannelMap, assumptions
 from drivers.daq.timing import BlockTimes, ScanTimeline
-from drivers.sensors import ChannelMap, assumptions
-from gateway.clock import Clock
-from gateway.errors import DeviceError
-from gateway.record import Record
+from gateway.core.backoff import Backoff
+from gateway.core.clock import Clock
+from gateway.core.errors import DeviceError
+from gateway.core.record import Record
 
 log = logging.getLogger(__name__)
 
@@ -329,7 +329,7 @@ class DaqDriver:
 
 def driver_from_config(daq: Any, publish: Publish, clock: Clock, *,
                        source: str = "<built-in reference car>") -> DaqDriver:
-    """A :class:`DaqDriver` for a ``[devices.daq]`` config (gateway.config.DaqConfig)."""
+    """A :class:`DaqDriver` for a ``[devices.daq]`` config (gateway.runtime.config.DaqConfig)."""
     on_raw = None
     if daq.raw:
         def on_raw(data: bytes) -> None:

@@ -1,6 +1,6 @@
 """DAQ blocks → sungate records: ``/daq/volts`` for every scan, engineering topics as means.
 
-Engineering values come from the channel map (drivers/sensors.py); each configured
+Engineering values come from the channel map (drivers/daq/sensors.py); each configured
 (topic, field) is published as the mean over a window of ``rate / publish_hz`` scans,
 stamped at the window's centre. Derived fields (bus and PV power, irradiance) are
 computed per scan before averaging. A field whose window held any out-of-range scan is
@@ -16,9 +16,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from drivers.daq.api import Block
+from drivers.daq.sensors import ChannelMap, Scaled
 from drivers.daq.timing import BlockTimes
-from drivers.sensors import ChannelMap, Scaled
-from gateway.record import Record
+from gateway.core.record import Record
 
 log = logging.getLogger(__name__)
 

@@ -44,7 +44,7 @@ from drivers.daq.stream_protocol import (
     reply_value,
 )
 from drivers.serial_link import LINK_ERRORS, open_serial
-from gateway.errors import DeviceError
+from gateway.core.errors import DeviceError
 
 log = logging.getLogger(__name__)
 

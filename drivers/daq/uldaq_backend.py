@@ -32,7 +32,7 @@ from drivers.daq.api import (
     ScanStart,
     ScanStatus,
 )
-from gateway.errors import DeviceError
+from gateway.core.errors import DeviceError
 
 log = logging.getLogger(__name__)
 

@@ -28,12 +28,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from drivers.backoff import Backoff
-from gateway.errors import ConfigError, ProtocolError, SungateError
-from gateway.log_repair import is_sealed
-from gateway.mcap_log import SegmentState, file_sha256, software_version
-from gateway.record import Record
-from gateway.retention import list_segments, mark_confirmed
+from gateway.core.backoff import Backoff
+from gateway.core.errors import ConfigError, ProtocolError, SungateError
+from gateway.core.record import Record
+from gateway.mcaplog.layout import file_sha256, software_version
+from gateway.mcaplog.repair import is_sealed
+from gateway.mcaplog.retention import list_segments, mark_confirmed
+from gateway.mcaplog.sink import SegmentState
 from gateway.uplink import protocol as p
 from gateway.uplink.coding import McapCoder
 from gateway.uplink.stream import is_loopback

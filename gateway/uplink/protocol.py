@@ -29,7 +29,7 @@ from typing import Any, ClassVar
 
 import zstandard
 
-from gateway.errors import ProtocolError
+from gateway.core.errors import ProtocolError
 
 MAGIC = b"SG"
 VERSION = 1  # of the framing (the header's version byte)

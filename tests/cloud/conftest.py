@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 from cloud.receiver import ReceiverConfig, ReceiverThread
-from gateway.mcap_log import SegmentState
+from gateway.mcaplog.sink import SegmentState
 from gateway.uplink.client import UplinkClient, UplinkSettings
 
 VEHICLE = "car1"

@@ -28,7 +28,7 @@ import pytest
 from cloud.catalog import CATALOG_NAME
 from cloud.receiver import Receiver, ReceiverThread
 from cloud.storage import VehicleStore
-from gateway.retention import is_confirmed
+from gateway.mcaplog.retention import is_confirmed
 from gateway.uplink import protocol as p
 from tests.cloud.conftest import VEHICLE, FakeLog, assert_identical, receiver_config, sha
 

@@ -12,7 +12,7 @@ import pytest
 
 from cloud.catalog import Catalog
 from cloud.receiver import ReceiverConfig, ReceiverThread, load_tokens
-from gateway.errors import ConfigError
+from gateway.core.errors import ConfigError
 from gateway.uplink import protocol as p
 from tests.cloud.conftest import SESSION, TOKEN, VEHICLE, receiver_config
 

@@ -10,10 +10,10 @@ import pytest
 
 from cloud import commands
 from cloud.catalog import Catalog
-from gateway import config
-from gateway.clock import Clock
-from gateway.errors import ConfigError
-from gateway.runtime import Gateway
+from gateway.core.clock import Clock
+from gateway.core.errors import ConfigError
+from gateway.runtime import config
+from gateway.runtime.gateway import Gateway
 from tests.cloud.conftest import TOKEN, VEHICLE
 from tests.polling import wait_for
 from twin_runtime.model import default_model, save_model

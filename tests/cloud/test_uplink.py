@@ -11,7 +11,7 @@ import pytest
 from cloud import commands
 from cloud.catalog import Catalog
 from cloud.receiver import ReceiverThread
-from gateway.retention import is_confirmed
+from gateway.mcaplog.retention import is_confirmed
 from gateway.uplink import protocol as p
 from tests.cloud.conftest import (
     VEHICLE,
@@ -85,8 +85,8 @@ def test_reconnect_mid_segment_resumes_without_duplication(receiver, clients, ca
 
 def test_restart_ships_backlog_of_earlier_sessions(receiver, clients, car_dir, cloud_dir):
     """Sealed MCAP segments of an earlier run on disk are found and shipped, oldest first."""
-    from gateway.mcap_log import McapSink
-    from gateway.record import Record
+    from gateway.core.record import Record
+    from gateway.mcaplog.sink import McapSink
     from tests.fake_time import FakeTime
 
     ft = FakeTime()
@@ -332,9 +332,11 @@ def test_bandwidth_cap_still_ships_everything(receiver, clients, car_dir, cloud_
 def test_uplink_config_and_cli_overrides():
     import argparse
 
-    from gateway import config
-    from gateway.cli import UsageError, _uplink_overrides, build_parser
-    from gateway.errors import ConfigError
+    from gateway.cli.app import build_parser
+    from gateway.cli.exits import UsageError
+    from gateway.cli.overrides import uplink_overrides
+    from gateway.core.errors import ConfigError
+    from gateway.runtime import config
     from gateway.uplink.client import UplinkSettings
 
     cfg = config.parse('[uplink]\nhost = "127.0.0.1"\nport = 7701\ntoken = "t"\n'
@@ -347,10 +349,10 @@ def test_uplink_config_and_cli_overrides():
         config.parse('[uplink]\nhots = "x"\n', "car.toml")
     args = build_parser().parse_args(["run", "--cloud", "127.0.0.1:9", "--token", "T",
                                       "--drain-timeout", "5"])
-    assert _uplink_overrides(args) == {"uplink.host": "127.0.0.1", "uplink.port": 9,
+    assert uplink_overrides(args) == {"uplink.host": "127.0.0.1", "uplink.port": 9,
                                        "uplink.token": "T", "uplink.drain_timeout_s": 5.0}
     with pytest.raises(UsageError, match="HOST:PORT"):
-        _uplink_overrides(argparse.Namespace(cloud="nowhere"))
+        uplink_overrides(argparse.Namespace(cloud="nowhere"))
     with pytest.raises(ConfigError, match="plaintext"):
         UplinkSettings("cloud.example.org", 7700).ssl_context()
 
@@ -395,7 +397,7 @@ class _McapCar:
     """A real zstd McapSink on a fake clock: each :meth:`second` logs 1 s and flushes."""
 
     def __init__(self, car_dir, seed: int = 1) -> None:
-        from gateway.mcap_log import McapSink
+        from gateway.mcaplog.sink import McapSink
         from tests.cloud.conftest import SESSION
         from tests.fake_time import FakeTime
 
@@ -411,7 +413,7 @@ class _McapCar:
             self.client.notify(state)
 
     def second(self) -> None:
-        from gateway.record import Record
+        from gateway.core.record import Record
 
         for i in range(200):
             self.sink.handle(Record("/daq/volts", self.ft.time_ns() + i, {

@@ -7,13 +7,13 @@ import itertools
 import numpy as np
 import pytest
 
-from drivers.backoff import Backoff
 from drivers.daq import BACKENDS, backend_class
 from drivers.daq.driver import DaqDriver, DaqSettings
 from drivers.daq.emulated import EmulatedBackend
-from drivers.sensors import reference_channels
-from gateway import topics
-from gateway.errors import ConfigError
+from drivers.daq.sensors import reference_channels
+from gateway.core import topics
+from gateway.core.backoff import Backoff
+from gateway.core.errors import ConfigError
 from tests.fake_time import FakeTime
 
 TRUTH = {"bus_voltage": 96.0, "bus_current": 18.6, "pv_current": 6.8, "light": 30000.0,

@@ -8,7 +8,6 @@ import sys
 import numpy as np
 import pytest
 
-from drivers.backoff import Backoff
 from drivers.daq.api import (
     BackendOptions,
     DaqDisconnected,
@@ -17,9 +16,10 @@ from drivers.daq.api import (
     ScanConfig,
 )
 from drivers.daq.driver import DaqDriver, DaqSettings
+from drivers.daq.sensors import ChannelMap, reference_channels
 from drivers.daq.uldaq_backend import UldaqBackend
-from drivers.sensors import ChannelMap, reference_channels
-from gateway.errors import DeviceError
+from gateway.core.backoff import Backoff
+from gateway.core.errors import DeviceError
 from tests.drivers import fake_uldaq
 from tests.fake_time import FakeTime
 
@@ -129,7 +129,8 @@ def test_missing_library_is_a_clear_device_error(monkeypatch):
 
 
 def test_uldaq_is_imported_only_when_configured():
-    code = ("import sys; from gateway import config, runtime; from gateway.clock import Clock;"
+    code = ("import sys; from gateway.runtime import config, gateway as runtime;"
+            " from gateway.core.clock import Clock;"
             "cfg = config.default(); runtime.build_drivers(cfg, lambda r: None, Clock());"
             "print('uldaq' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,

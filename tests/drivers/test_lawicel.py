@@ -8,7 +8,7 @@ from hypothesis import strategies as st
 
 from drivers import lawicel
 from drivers.can_frame import CanFrame
-from gateway.errors import ProtocolError
+from gateway.core.errors import ProtocolError
 
 
 @st.composite

@@ -12,7 +12,6 @@ from collections import Counter
 import can
 import pytest
 
-from drivers.backoff import Backoff
 from drivers.can_frame import CanFrame
 from drivers.motor_can import (
     CanSettings,
@@ -26,10 +25,12 @@ from firmware_mocks.faults import Fault, FaultSchedule
 from firmware_mocks.mitsuba import MitsubaEmulator
 from firmware_mocks.trajectory import TrackTrajectory
 from firmware_mocks.wavesculptor22 import DriverControlsEmulator, Ws22Device, Ws22Emulator
-from gateway import config, runtime
-from gateway.clock import Clock
-from gateway.errors import ConfigError
-from gateway.topics import lookup
+from gateway.core.backoff import Backoff
+from gateway.core.clock import Clock
+from gateway.core.errors import ConfigError
+from gateway.core.topics import lookup
+from gateway.runtime import config
+from gateway.runtime import gateway as runtime
 from tests.polling import wait_for
 
 FAST = Backoff(initial_s=0.01, cap_s=0.05, rng=random.Random(1))
@@ -272,8 +273,8 @@ def test_open_bus_passes_interface_options():
 
 def test_records_of_a_frame_go_to_the_bus_in_one_hand_off():
     from drivers.motor_can import batch_publisher
-    from gateway.bus import Bus
-    from gateway.record import Record
+    from gateway.core.bus import Bus
+    from gateway.core.record import Record
 
     bus = Bus()
     assert batch_publisher(bus.publish) == bus.publish_many

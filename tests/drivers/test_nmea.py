@@ -26,9 +26,9 @@ from drivers.nmea import (
     format_date,
     format_time,
 )
-from gateway.clock import Clock
-from gateway.record import Record
-from gateway.topics import lookup
+from gateway.core.clock import Clock
+from gateway.core.record import Record
+from gateway.core.topics import lookup
 
 NMEA_DIR = Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "nmea"
 GPSD_LOGS = ("gr8013-w", "bu353s4", "mtk-3301", "nmea-fuzzy-cases", "neo-m8n", "beidou-bd")
@@ -531,7 +531,9 @@ def test_random_bytes_never_raise(data: bytes, cuts: list[int], strict: bool) ->
     decoder = NmeaDecoder(strict=strict)
     records = _feed_chunked(decoder, data, cuts)
     stats = decoder.stats()
-    assert stats["frames"] >= 0 and stats["skipped_bytes"] <= len(data)
+    assert stats["records"] == len(records)  # every record it made was handed out, once
+    assert stats["frames"] <= stats["lines"]  # a frame is a whole line
+    assert stats["skipped_bytes"] <= len(data)
     for r in records:
         assert lookup(r.topic).missing_fields(r.data) == []
 

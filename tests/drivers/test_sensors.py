@@ -9,8 +9,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from drivers import sensors as s
-from gateway.errors import ConfigError
+from drivers.daq import sensors as s
+from gateway.core.errors import ConfigError
 
 # spec daq_usb2000_and_sensors.md §4: (sensor, volts, expected value)
 KSD_4U = s.Linear(30.0)

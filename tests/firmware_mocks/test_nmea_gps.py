@@ -20,9 +20,9 @@ from firmware_mocks.nmea_gps import (
 from firmware_mocks.plant_interface import KinematicState
 from firmware_mocks.pty_link import PtyPort
 from firmware_mocks.trajectory import TrackTrajectory
-from gateway.clock import Clock
-from gateway.errors import ConfigError
-from gateway.record import Record
+from gateway.core.clock import Clock
+from gateway.core.errors import ConfigError
+from gateway.core.record import Record
 from tests.polling import wait_for
 
 PLANT = TrackTrajectory()
@@ -164,7 +164,7 @@ Rig = Callable[..., tuple[NmeaGpsEmulator, NmeaDriver, list[Record]]]
 
 
 @pytest.fixture
-def rig(tmp_path: Path) -> Iterator[Rig]:
+def pty_rig(tmp_path: Path) -> Iterator[Rig]:
     """Start an emulator on a pty and the driver on its path; always stop both."""
     made: list[NmeaGpsEmulator | NmeaDriver] = []
 
@@ -191,8 +191,8 @@ def rig(tmp_path: Path) -> Iterator[Rig]:
 
 
 
-def test_driver_reads_fixes_at_the_epoch_rate(rig: Rig) -> None:
-    _emu, drv, records = rig()
+def test_driver_reads_fixes_at_the_epoch_rate(pty_rig: Rig) -> None:
+    _emu, drv, records = pty_rig()
     assert wait_for(lambda: len(_topic(records, "/gps/fix")) >= 7, 4.0)
     fixes = _topic(records, "/gps/fix")
     stamps = [_stamp_ns(f) for f in fixes]
@@ -207,8 +207,8 @@ def test_driver_reads_fixes_at_the_epoch_rate(rig: Rig) -> None:
     assert h["errors_by_kind"].get("checksum", 0) == 0
 
 
-def test_corruption_is_counted_and_never_gives_a_wrong_fix(rig: Rig) -> None:
-    _emu, drv, records = rig(faults=FaultSchedule((Fault("corrupt", 0.0, 100.0, 0.003),)),
+def test_corruption_is_counted_and_never_gives_a_wrong_fix(pty_rig: Rig) -> None:
+    _emu, drv, records = pty_rig(faults=FaultSchedule((Fault("corrupt", 0.0, 100.0, 0.003),)),
                              speedup=4.0)
     assert wait_for(lambda: drv.health()["errors"] >= 3 and
                      len(_topic(records, "/gps/fix")) >= 10, 4.0)
@@ -221,8 +221,8 @@ def test_corruption_is_counted_and_never_gives_a_wrong_fix(rig: Rig) -> None:
     assert set(drv.health()["errors_by_kind"]) & {"checksum", "parse", "no_checksum"}
 
 
-def test_unplug_makes_the_driver_reconnect_and_fixes_resume(rig: Rig) -> None:
-    _emu, drv, records = rig(faults=FaultSchedule((Fault("unplug", 0.6, 0.5),)))
+def test_unplug_makes_the_driver_reconnect_and_fixes_resume(pty_rig: Rig) -> None:
+    _emu, drv, records = pty_rig(faults=FaultSchedule((Fault("unplug", 0.6, 0.5),)))
     assert wait_for(lambda: drv.health()["reconnects"] >= 1, 4.0)
     before = len(_topic(records, "/gps/fix"))
     assert wait_for(lambda: len(_topic(records, "/gps/fix")) >= before + 3, 3.0)

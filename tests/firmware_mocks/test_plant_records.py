@@ -10,7 +10,7 @@ import pytest
 from firmware_mocks.plant import VehiclePlant
 from firmware_mocks.plant_records import DEFAULT_RATES_HZ, plant_records
 from firmware_mocks.scenario import load_scenario, parse_scenario
-from gateway.topics import lookup
+from gateway.core.topics import lookup
 
 
 @pytest.fixture(scope="module")

@@ -15,7 +15,7 @@ from firmware_mocks.scenario import (
     load_scenario,
     parse_scenario,
 )
-from gateway.errors import ConfigError
+from gateway.core.errors import ConfigError
 
 CONTRACT_KEYS = {
     "track": {"length_m", "curve_radius_m", "origin_lat", "origin_lon", "shade"},

@@ -22,7 +22,7 @@ from drivers.slcan_bus import SlcanBus
 from firmware_mocks.pty_link import PtyPort
 from firmware_mocks.slcan_adapter import SlcanAdapterDevice, SlcanAdapterEmulator
 from firmware_mocks.trajectory import TrackTrajectory
-from gateway.clock import Clock
+from gateway.core.clock import Clock
 from tests.polling import wait_for
 
 

@@ -11,7 +11,7 @@ import pytest
 from drivers.daq import stream_protocol as sp
 from drivers.daq.api import BackendOptions
 from drivers.daq.driver import DaqDriver, DaqSettings
-from drivers.sensors import reference_channels
+from drivers.daq.sensors import reference_channels
 from firmware_mocks.faults import Fault, FaultSchedule
 from firmware_mocks.pty_link import PtyPort
 from firmware_mocks.trajectory import TrackTrajectory
@@ -22,7 +22,7 @@ from firmware_mocks.usb2000 import (
     Usb2000Emulator,
     plant_values,
 )
-from gateway.clock import Clock
+from gateway.core.clock import Clock
 from tests.polling import wait_for
 
 

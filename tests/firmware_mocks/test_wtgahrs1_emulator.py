@@ -13,7 +13,7 @@ from firmware_mocks.faults import Fault, FaultSchedule
 from firmware_mocks.pty_link import PtyPort
 from firmware_mocks.trajectory import TrackTrajectory
 from firmware_mocks.wtgahrs1 import FactorySettings, Wtgahrs1Device, Wtgahrs1Emulator
-from gateway.clock import Clock
+from gateway.core.clock import Clock
 from tests.polling import wait_for
 
 
@@ -76,7 +76,7 @@ def test_cycle_bytes_decode_to_plant_state():
 # -- on a pty, through the real driver ---------------------------------------------------
 
 @pytest.fixture
-def rig(tmp_path):
+def pty_rig(tmp_path):
     """Start an emulator and a driver; always stop both."""
     made: list[object] = []
 
@@ -101,8 +101,8 @@ def rig(tmp_path):
 
 
 
-def test_driver_reads_emulator_at_configured_baud(rig):
-    _emu, drv, records = rig()
+def test_driver_reads_emulator_at_configured_baud(pty_rig):
+    _emu, drv, records = pty_rig()
     assert wait_for(lambda: sum(r.topic == "/gps/fix" for r in records) >= 5)
     topics = Counter(r.topic for r in records)
     assert {"/imu/accel", "/imu/gyro", "/imu/attitude", "/imu/quaternion", "/imu/mag",
@@ -112,23 +112,23 @@ def test_driver_reads_emulator_at_configured_baud(rig):
     assert all(r.t_ns is not None for r in records)
 
 
-def test_probe_finds_device_at_another_baud(rig):
-    emu, drv, records = rig(factory=FactorySettings(baud=9600), baud=115200)
+def test_probe_finds_device_at_another_baud(pty_rig):
+    emu, drv, records = pty_rig(factory=FactorySettings(baud=9600), baud=115200)
     assert wait_for(lambda: any(r.topic == "/gps/fix" for r in records), 8.0)
     assert drv.health()["probed_baud"] == 9600
     assert emu.noise_bytes > 0  # the host heard only noise while it listened at 115200
 
 
-def test_wrong_baud_without_probe_yields_nothing_and_commands_are_lost(rig):
-    emu, _drv, records = rig(factory=FactorySettings(baud=9600), baud=115200,
+def test_wrong_baud_without_probe_yields_nothing_and_commands_are_lost(pty_rig):
+    emu, _drv, records = pty_rig(factory=FactorySettings(baud=9600), baud=115200,
                             settings=Wtgahrs1Settings(probe=False, rate_hz=20.0))
     time.sleep(1.5)
     assert records == []
     assert emu.device.rate_hz == 10.0  # the configuration never arrived
 
 
-def test_rate_change_through_configuration_shows_in_record_rate(rig):
-    emu, drv, records = rig(settings=Wtgahrs1Settings(rate_hz=20.0), rate=20.0)
+def test_rate_change_through_configuration_shows_in_record_rate(pty_rig):
+    emu, drv, records = pty_rig(settings=Wtgahrs1Settings(rate_hz=20.0), rate=20.0)
     assert wait_for(lambda: drv.health().get("config_verified") is not None, 5.0)
     assert drv.health()["config_verified"] is True
     assert emu.device.rate_hz == 20.0 and emu.device.flash[wit.REG_RRATE] == 0x07
@@ -140,8 +140,8 @@ def test_rate_change_through_configuration_shows_in_record_rate(rig):
     assert 15 <= rate <= 25
 
 
-def test_unplug_and_replug_recovers(rig):
-    _emu, drv, records = rig(faults=FaultSchedule((Fault("unplug", 1.0, 1.0),)))
+def test_unplug_and_replug_recovers(pty_rig):
+    _emu, drv, records = pty_rig(faults=FaultSchedule((Fault("unplug", 1.0, 1.0),)))
     assert wait_for(lambda: drv.health()["reconnects"] >= 1, 8.0)
     before = len(records)
     assert wait_for(lambda: len(records) > before + 20, 5.0)
@@ -151,8 +151,8 @@ def test_unplug_and_replug_recovers(rig):
     assert gap_ns >= 0.5e9
 
 
-def test_corruption_is_counted_never_published(rig):
-    emu, drv, records = rig(faults=FaultSchedule((Fault("corrupt", 0.0, 100.0, 0.002),)))
+def test_corruption_is_counted_never_published(pty_rig):
+    emu, drv, records = pty_rig(faults=FaultSchedule((Fault("corrupt", 0.0, 100.0, 0.002),)))
     assert wait_for(lambda: drv.health()["errors"] > 0, 8.0)
     plant = emu.plant
     for r in records:
@@ -162,16 +162,16 @@ def test_corruption_is_counted_never_published(rig):
     assert plant is not None
 
 
-def test_stall_is_flagged_and_clears(rig):
-    _emu, drv, _records = rig(faults=FaultSchedule((Fault("stall", 1.0, 2.0),)))
+def test_stall_is_flagged_and_clears(pty_rig):
+    _emu, drv, _records = pty_rig(faults=FaultSchedule((Fault("stall", 1.0, 2.0),)))
     assert wait_for(lambda: drv.health().get("stalled") is True, 5.0)
     assert drv.health()["errors_by_kind"]["stall"] == 1
     assert wait_for(lambda: drv.health().get("stalled") is False, 5.0)
     assert drv.health()["reconnects"] == 0  # a stall is not an unplug
 
 
-def test_baud_changed_under_the_driver_is_found_again(rig):
-    emu, drv, records = rig()
+def test_baud_changed_under_the_driver_is_found_again(pty_rig):
+    emu, drv, records = pty_rig()
     assert wait_for(lambda: len(records) > 20)
     emu.device.registers[wit.REG_BAUD] = wit.BAUD_CODES[9600]  # e.g. the vendor tool
     assert wait_for(lambda: drv.health().get("probed_baud") == 9600, 10.0)

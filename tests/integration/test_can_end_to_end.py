@@ -13,8 +13,8 @@ import pytest
 
 from drivers.can_frame import CanFrame, to_message
 from firmware_mocks.stack import DEVICES
-from gateway.cli import build_parser
-from gateway.config import DevicesConfig
+from gateway.cli.app import build_parser
+from gateway.runtime.config import DevicesConfig
 from tests.integration.conftest import cat, wait_for_ports
 
 pytestmark = pytest.mark.integration

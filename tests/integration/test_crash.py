@@ -13,8 +13,8 @@ from pathlib import Path
 import pytest
 from mcap.reader import make_reader
 
-from gateway.log_reader import iter_messages
-from gateway.log_repair import is_sealed
+from gateway.mcaplog.reader import iter_messages
+from gateway.mcaplog.repair import is_sealed
 
 pytestmark = pytest.mark.integration
 

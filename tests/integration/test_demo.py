@@ -10,8 +10,8 @@ from pathlib import Path
 import pytest
 
 from firmware_mocks.scenario import load_scenario
-from gateway.log_reader import iter_messages
-from gateway.twin_cli import logged_twin_car
+from gateway.cli.twin import logged_twin_car
+from gateway.mcaplog.reader import iter_messages
 from tests.integration.conftest import Procs
 
 pytestmark = pytest.mark.integration

@@ -1,0 +1,93 @@
+"""The ``sungate`` command: one entry point, one module per subcommand.
+
+Exit status: 0 ok, 1 runtime failure, 2 bad usage or bad input (one line on stderr
+naming the file, line or byte offset); see :mod:`gateway.cli.exits`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from collections.abc import Sequence
+
+from gateway.cli import bench, cloud, decode, demo, emulate, log, report, run, twin
+from gateway.cli.exits import EXIT_FAILURE, EXIT_OK, exit_status
+from gateway.core.errors import SungateError
+
+# (name, module, one-line help, description). Each module has configure_parser(p).
+COMMANDS = (
+    ("run", run, "run the gateway on the car's devices (or --mock)",
+     "The gateway: reads every configured device, stamps each reading with the gateway "
+     "clock and logs it to rolling MCAP segments until --duration passes or SIGINT/SIGTERM; "
+     "then seals the open segment and prints the segment paths."),
+    ("demo", demo, "the paper's track experiment on emulated hardware",
+     "Runs the vehicle plant and every device emulator (WTGAHRS1, NMEA GPS, USB-2000 DAQ, "
+     "WaveSculptor22 over slcan) in their own process, the gateway on them through the real "
+     "drivers, a cloud receiver on 127.0.0.1 and the twin; shows a live status line and ends "
+     "with the paper-vs-sungate energy table. The car's log goes to DIR/car/, the cloud's "
+     "copy to DIR/cloud/."),
+    ("emulate", emulate, "run only the emulated devices (for another gateway)",
+     "Runs the vehicle plant (a scenario) and the emulators on ptys until killed. Prints the "
+     "device paths as JSON and writes them to --ports; point 'sungate run --port "
+     "DEVICE=PATH' at them."),
+    ("decode", decode, "decode a raw capture to JSON records",
+     "Decodes a raw device capture: one JSON record per line on stdout ({topic, t_ns, "
+     "data}), a JSON stats object on stderr (frames, errors by kind, skipped_bytes). t_ns is "
+     "null where the capture has no time."),
+    ("log", log, "inspect and print MCAP logs",
+     "Tools for the gateway's MCAP segments; they read torn (crashed) segments too."),
+    ("cloud", cloud, "the cloud receiver: serve, send commands",
+     "The cloud side of the uplink (docs/protocols/uplink.md)."),
+    ("twin", twin, "the digital twin off the car: simulate, replay, fit",
+     "The hybrid twin (twin_runtime, docs/TWIN.md) on a scenario (forward), on logged drives "
+     "(shadow replay), or fitted from logged drives."),
+    ("report", report, "an HTML page of plots and tables of a drive",
+     "Reads MCAP segments (or folders of them) and writes one self-contained HTML page: "
+     "span, distance, energy measured vs twin, device health, plots of speed, power, light, "
+     "energy, SOC and the track, and the topics with their rates."),
+    ("bench", bench, "run the benchmarks and print their figures",
+     "Runs bench/bench_NAME.py from the source checkout."),
+)
+# Commands that run for a while: their progress is INFO, shown by default.
+LONG_RUNNING = frozenset({"run", "demo", "emulate", "cloud"})
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The whole command line."""
+    parser = argparse.ArgumentParser(
+        prog="sungate",
+        description="Data-acquisition gateway and digital twin for solar and light electric "
+        "vehicles: drivers for the car's instruments, one clock, an MCAP logger, and emulated "
+        "devices so the whole stack runs without hardware.",
+        epilog="Start with 'sungate demo'. Each command has its own --help.",
+    )
+    parser.add_argument("-v", "--verbose", action="count", default=0,
+                        help="more log output (-vv for debug)")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for name, module, help_text, description in COMMANDS:
+        module.configure_parser(sub.add_parser(name, help=help_text, description=description))
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``sungate`` console script."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    level = logging.WARNING - 10 * min(args.verbose, 2)
+    if args.command in LONG_RUNNING and not args.verbose:
+        level = logging.INFO
+    logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:
+        return int(args.func(args) or 0)
+    except SungateError as exc:
+        print(f"sungate {args.command}: {exc}", file=sys.stderr)
+        return exit_status(exc)
+    except BrokenPipeError:
+        return EXIT_OK  # `sungate log cat | head` is a normal way to use it
+    except KeyboardInterrupt:
+        return EXIT_FAILURE
+
+
+if __name__ == "__main__":
+    sys.exit(main())

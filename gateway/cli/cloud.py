@@ -1,0 +1,102 @@
+"""``sungate cloud serve|send``: run the receiver, queue a command for a vehicle."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+from pathlib import Path
+
+from cloud import commands
+from cloud.receiver import ReceiverConfig, load_tokens, serve
+from gateway.cli.arguments import host_port
+from gateway.core.errors import ConfigError
+
+log = logging.getLogger(__name__)
+
+DEFAULT_DATA = "cloud-data"
+
+
+def cmd_serve(args: argparse.Namespace) -> int:
+    """Run the receiver until SIGINT/SIGTERM."""
+    host, port = args.listen
+    http_host, http_port = args.http if args.http else (None, 0)
+    cfg = ReceiverConfig(
+        Path(args.data), host, port,
+        tls_cert=Path(args.tls_cert) if args.tls_cert else None,
+        tls_key=Path(args.tls_key) if args.tls_key else None,
+        tls_client_ca=Path(args.tls_client_ca) if args.tls_client_ca else None,
+        tokens=load_tokens(Path(args.tokens)) if args.tokens else None,
+        heartbeat_s=args.heartbeat, handshake_timeout_s=args.handshake_timeout,
+        max_vehicle_bytes=int(args.max_vehicle_mb * 2**20) if args.max_vehicle_mb else None,
+        prompt=args.prompt, http_host=http_host, http_port=http_port)
+    if cfg.tokens is None:
+        log.warning(
+            "no --tokens file: any vehicle id is accepted without a token")
+    return serve(cfg)
+
+
+def cmd_send(args: argparse.Namespace) -> int:
+    """Queue a command; print it as JSON."""
+    if args.kind == "twin-model":  # the third argument is the model file
+        if not args.json:
+            raise ConfigError("twin-model: give the model FILE")
+        cmd_args = commands.twin_model_args(Path(args.json))
+    else:
+        try:
+            cmd_args = json.loads(args.json) if args.json else {}
+        except ValueError as exc:
+            raise ConfigError(f"command arguments are not JSON: {exc}") from None
+    queued = commands.queue(Path(args.data), args.vehicle, args.kind, cmd_args,
+                            args.expires)
+    print(json.dumps(queued.to_obj()))
+    return 0
+
+
+def configure_parser(p: argparse.ArgumentParser) -> None:
+    """The ``cloud`` subcommands."""
+    sub = p.add_subparsers(dest="cloud_command", metavar="SUBCOMMAND", required=True)
+    s = sub.add_parser("serve", help="run the cloud receiver",
+                       description="Receives the cars' MCAP segments over the uplink protocol "
+                       "(docs/protocols/uplink.md) and stores them under DIR/<vehicle>/"
+                       "<session>/, byte-identical to the car's. Without TLS options it "
+                       "refuses to listen on a non-loopback address.")
+    s.add_argument("--listen", type=host_port, default=("127.0.0.1", 7700),
+                   metavar="HOST:PORT", help="where to listen (default 127.0.0.1:7700; "
+                   "port 0 picks one, printed as JSON on stdout)")
+    s.add_argument("--data", required=True, metavar="DIR", help="where the copies go")
+    s.add_argument("--tls-cert", metavar="F", help="server certificate chain (PEM)")
+    s.add_argument("--tls-key", metavar="F", help="server private key (PEM)")
+    s.add_argument("--tls-client-ca", metavar="F", help="also accept client certificates "
+                   "from this CA; the certificate must name the vehicle (SAN or CN)")
+    s.add_argument("--tokens", metavar="F", help='TOML file: [vehicles] car1 = "s3cret"; '
+                   "a vehicle not listed or with the wrong token is refused")
+    s.add_argument("--http", type=host_port, metavar="HOST:PORT",
+                   help="serve a JSON API: /vehicles, /vehicles/ID/segments, "
+                   "/vehicles/ID/commands, /health")
+    s.add_argument("--heartbeat", type=float, default=20.0, metavar="S",
+                   help="heartbeat interval announced to the cars (default 20 s)")
+    s.add_argument("--handshake-timeout", type=float, default=10.0, metavar="S",
+                   help="a HELLO must arrive within S seconds (default 10)")
+    s.add_argument("--max-vehicle-mb", type=float, metavar="MB",
+                   help="disk quota per vehicle (default: none)")
+    s.add_argument("--prompt", default="", metavar="TEXT",
+                   help="the prompt sent to every car on connect")
+    s.set_defaults(func=cmd_serve)
+
+    s = sub.add_parser("send", help="queue a command for a vehicle",
+                       description="Queues a command in the receiver's catalog; it is "
+                       "delivered now or when the vehicle next connects, and re-sent until "
+                       "answered or expired. Kinds: ping, set_config "
+                       '{"key": K, "value": V}, show_prompt {"text": T}, reload_twin (the '
+                       "car re-reads its [twin] model file), twin-model FILE (push a model "
+                       "from 'sungate twin fit'; the car checks it and hot-swaps it).")
+    s.add_argument("vehicle", metavar="VEHICLE")
+    s.add_argument("kind", metavar="KIND")
+    s.add_argument("json", nargs="?", metavar="JSON|FILE", help="arguments (a JSON object); "
+                   "for twin-model the model file")
+    s.add_argument("--data", default=DEFAULT_DATA, metavar="DIR",
+                   help=f"the receiver's --data (default {DEFAULT_DATA})")
+    s.add_argument("--expires", type=float, metavar="S",
+                   help="drop the command if not delivered within S seconds")
+    s.set_defaults(func=cmd_send)

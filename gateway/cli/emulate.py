@@ -1,0 +1,165 @@
+"""``sungate emulate``: the vehicle plant and the device emulators on ptys, until killed.
+
+Also the mock stack's options and plant, which ``sungate run --mock`` shares.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import tempfile
+from pathlib import Path
+
+from firmware_mocks.faults import Fault, FaultSchedule
+from firmware_mocks.plant import VehiclePlant
+from firmware_mocks.scenario import load_scenario
+from firmware_mocks.stack import DEVICES, LIVE_HISTORY_S, MockStack, StackOptions
+from firmware_mocks.wtgahrs1 import FactorySettings
+from gateway.cli.arguments import positive_float
+from gateway.cli.exits import EXIT_OK, UsageError
+from gateway.cli.signals import stop_on_signals
+from gateway.core.clock import Clock
+from gateway.core.errors import SungateError
+from gateway.runtime import config
+from gateway.runtime.config import CarConfig
+
+DEFAULT_SCENARIO = "paper-track-40kmh"
+
+
+def fault_argument(text: str) -> tuple[str, Fault]:
+    """``DEVICE:KIND@START+DURATION[:RATE]`` as (device, fault)."""
+    device, sep, spec = text.partition(":")
+    if not sep:
+        raise argparse.ArgumentTypeError(
+            f"bad fault {text!r}: expected DEVICE:KIND@START+DURATION[:RATE], "
+            "e.g. wtgahrs1:unplug@3+2")
+    try:
+        return device, Fault.parse(spec)
+    except SungateError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def epoch_argument(text: str) -> tuple[int, int]:
+    """``MONOTONIC_NS:UTC_NS`` of simulated t=0, shared by the processes of a demo."""
+    mono, sep, utc = text.partition(":")
+    if not sep or not mono.isdigit() or not utc.isdigit():
+        raise argparse.ArgumentTypeError(f"expected MONOTONIC_NS:UTC_NS, got {text!r}")
+    return int(mono), int(utc)
+
+
+def add_mock_options(p: argparse.ArgumentParser) -> None:
+    """The emulators' options, for ``emulate`` and ``run --mock``."""
+    p.add_argument("--fault", action="append", type=fault_argument,
+                   metavar="DEVICE:KIND@START+DUR",
+                   help="inject a fault into an emulator: KIND is corrupt, stall or unplug "
+                   "(can also: error_frames, bus_off; daq also: drop_blocks, bad_crc, "
+                   "overrun); START and DUR in seconds; corrupt "
+                   "takes :RATE (bit-flip probability per byte), error_frames :RATE (share of "
+                   "frames hit). Example: wtgahrs1:unplug@3+2. Repeatable")
+    p.add_argument("--seed", type=int, help="random seed of the emulators")
+    p.add_argument("--wtgahrs1-baud", type=int, metavar="BAUD",
+                   help="baud the emulated WTGAHRS1 starts at (its 'factory' baud)")
+    p.add_argument("--nmea-rate", type=positive_float, metavar="HZ",
+                   help="epochs per second of the emulated NMEA receiver")
+
+
+def stack_options(args: argparse.Namespace, cfg: CarConfig) -> StackOptions:
+    """What the mock stack emulates for the car ``cfg``, as the command line narrows it."""
+    faults: dict[str, list[Fault]] = {}
+    for device, fault in getattr(args, "fault", None) or []:
+        if device not in DEVICES:
+            raise UsageError(f"--fault: unknown device {device!r}; devices: {', '.join(DEVICES)}")
+        faults.setdefault(device, []).append(fault)
+    baud = getattr(args, "wtgahrs1_baud", None) or cfg.mock.wtgahrs1_factory_baud
+    return StackOptions(
+        wtgahrs1=cfg.devices.wtgahrs1.enabled and not getattr(args, "no_wtgahrs1", False),
+        nmea=cfg.devices.nmea.enabled and not getattr(args, "no_nmea", False),
+        wtgahrs1_factory=FactorySettings(baud=baud),
+        nmea_rate_hz=getattr(args, "nmea_rate", None) or cfg.devices.nmea.rate_hz,
+        nmea_talker=cfg.mock.nmea_talker,
+        nmea_baud=cfg.devices.nmea.baud,
+        seed=args.seed if getattr(args, "seed", None) is not None else cfg.mock.seed,
+        faults={d: FaultSchedule(tuple(f)) for d, f in faults.items()},
+        can=cfg.devices.can.enabled and not getattr(args, "no_can", False),
+        can_controller=cfg.devices.can.controller,
+        can_base_address=0x400 if cfg.devices.can.base_address is None
+        else cfg.devices.can.base_address,
+        can_dc_base_address=cfg.devices.can.dc_base_address,
+        can_driver_controls=not cfg.devices.can.drive.enabled,
+        can_dbc=cfg.devices.can.dbc or None,
+        daq=cfg.devices.daq.enabled and cfg.devices.daq.backend == "stream"
+        and not getattr(args, "no_daq", False),
+        daq_channels=cfg.devices.daq.channel_map(cfg.source),
+        daq_noise_v=cfg.mock.daq_noise_v,
+        daq_clock_error_ppm=cfg.mock.daq_clock_error_ppm,
+    )
+
+
+def mock_plant(args: argparse.Namespace, clock: Clock) -> VehiclePlant:
+    """The vehicle plant of ``--scenario`` (default: the paper's track run), seeded."""
+    scenario = load_scenario(getattr(args, "scenario", None) or DEFAULT_SCENARIO)
+    if getattr(args, "seed", None) is not None:
+        scenario = dataclasses.replace(scenario, run=dataclasses.replace(
+            scenario.run, seed=args.seed))
+    return VehiclePlant(scenario, start_utc_ns=clock.to_utc_ns(0), history_s=LIVE_HISTORY_S)
+
+
+def write_truth(plant: VehiclePlant, path: Path, at_s: float | None) -> None:
+    """The plant's totals (truth) at ``at_s`` (default: the scenario's duration),
+    atomically."""
+    t_s = at_s if at_s is not None else plant.scenario.run.duration_s
+    totals = plant.totals(t_s)
+    data = dataclasses.asdict(totals) if dataclasses.is_dataclass(totals) else dict(totals)
+    data["t_s"] = t_s
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(data, indent=2) + "\n")
+    tmp.replace(path)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the plant and the emulators; write their paths; run until killed."""
+    cfg = config.load(args.config)
+    clock = Clock(args.speedup, epoch=args.epoch)
+    workdir = Path(args.dir) if args.dir else Path(tempfile.mkdtemp(prefix="sungate-emu-"))
+    plant = mock_plant(args, clock)
+    stack = MockStack(clock, workdir, stack_options(args, cfg), plant=plant)
+    with stop_on_signals() as stop:
+        ports = stack.start()
+        try:
+            if args.ports:
+                stack.write_ports(Path(args.ports))
+            print(json.dumps(ports), flush=True)
+            while not stop.wait(0.1):
+                if args.duration is not None and clock.elapsed_s() >= args.duration:
+                    break
+        finally:
+            stack.stop()
+            if args.truth:
+                write_truth(plant, Path(args.truth), args.truth_at)
+    return EXIT_OK
+
+
+def configure_parser(p: argparse.ArgumentParser) -> None:
+    """``sungate emulate`` options."""
+    p.add_argument("-c", "--config", metavar="CAR.toml", help="car file (which devices)")
+    p.add_argument("--ports", metavar="FILE.json", help="write {device: path} here")
+    p.add_argument("--dir", metavar="DIR", help="folder for the stable device links "
+                   "(default: a new temporary folder)")
+    p.add_argument("--speedup", type=positive_float, default=1.0, metavar="X",
+                   help="run the emulators' clock X times faster than real time")
+    p.add_argument("--duration", type=positive_float, metavar="S",
+                   help="stop after S seconds of emulated time")
+    p.add_argument("--no-nmea", action="store_true", help="no NMEA receiver")
+    p.add_argument("--no-wtgahrs1", action="store_true", help="no WTGAHRS1")
+    p.add_argument("--no-can", action="store_true", help="no CAN motor controller")
+    p.add_argument("--no-daq", action="store_true", help="no DAQ board")
+    p.add_argument("--scenario", metavar="NAME|FILE", help="the plant's scenario (default: "
+                   "paper-track-40kmh)")
+    p.add_argument("--truth", metavar="FILE.json", help="on exit, write the plant's energy "
+                   "totals (its truth) here")
+    p.add_argument("--truth-at", type=positive_float, metavar="S", help="the simulated time "
+                   "the --truth totals are taken at (default: the scenario's duration)")
+    p.add_argument("--epoch", type=epoch_argument, help=argparse.SUPPRESS)
+    add_mock_options(p)
+    p.set_defaults(func=run)

@@ -1,0 +1,51 @@
+"""Command-line options as car-config overrides: ports, the cloud, the vehicle id."""
+
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+from gateway.cli.exits import UsageError
+from gateway.runtime import config
+from gateway.runtime.config import CarConfig
+
+
+def port_overrides(device: str, path: str, *, mock: bool = False) -> dict[str, Any]:
+    """Config overrides that point ``device`` at ``path`` (CAN: an slcan adapter there)."""
+    if device != "can":
+        return {f"devices.{device}.port": path}
+    out: dict[str, Any] = {"devices.can.interface": "slcan", "devices.can.channel": path}
+    if mock:  # the emulated adapter needs no settle time after opening
+        out["devices.can.sleep_after_open_s"] = 0.0
+    return out
+
+
+def uplink_overrides(args: argparse.Namespace) -> dict[str, Any]:
+    """``--cloud HOST:PORT --token T --cafile CA --drain-timeout S`` as config overrides."""
+    out: dict[str, Any] = {}
+    cloud = getattr(args, "cloud", None)
+    if cloud:
+        host, sep, port = cloud.rpartition(":")
+        if not sep or not host or not port.isdigit():
+            raise UsageError(f"--cloud {cloud!r}: expected HOST:PORT")
+        out["uplink.host"], out["uplink.port"] = host.strip("[]"), int(port)
+    for opt, key in (("token", "uplink.token"), ("cafile", "uplink.cafile"),
+                     ("drain_timeout", "uplink.drain_timeout_s")):
+        if getattr(args, opt, None) is not None:
+            out[key] = getattr(args, opt)
+    return out
+
+
+def gateway_config(args: argparse.Namespace) -> CarConfig:
+    """The car file of ``-c`` (or the reference car) with the command line's overrides."""
+    cfg = config.load(args.config)
+    overrides: dict[str, Any] = {}
+    if args.vehicle:
+        overrides["vehicle.id"] = args.vehicle
+    for item in args.port or []:
+        device, sep, path = item.partition("=")
+        if not sep:
+            raise UsageError(f"--port {item!r}: expected DEVICE=PATH")
+        overrides.update(port_overrides(device, path))
+    overrides.update(uplink_overrides(args))
+    return config.with_overrides(cfg, **overrides) if overrides else cfg
