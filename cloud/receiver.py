@@ -1,20 +1,20 @@
 """``sungate cloud serve``: the asyncio receiver that stores what cars ship, byte for byte.
 
-One task per connection. Nothing is accepted before an authenticated HELLO; a new HELLO
-for a vehicle evicts its older connection, which then may not write (a per-vehicle lock
-plus an ``evicted`` flag checked under it). APPENDs are written and fsynced before the
-ACK; SEAL is checked against length and sha256. With a protocol-2 car the APPENDs come
-through one zstd stream per connection (inflated within ``max_frame``) and MCAP chunks
-as their content (APPEND_CODED, re-created exactly or refused with ERROR ``coding``).
-Queued commands go out on connect and again until answered or expired. An optional
-``--http`` port serves a small JSON view.
+One task per connection, a loop around the sans-IO
+:class:`gateway.uplink.session.CloudSession`, which decides: nothing is accepted before an
+authenticated HELLO; a new HELLO for a vehicle evicts its older connection, which then may
+not write (a per-vehicle lock plus the session's ``evicted`` flag checked under it);
+APPENDs are written and fsynced before the ACK; SEAL is checked against length and sha256.
+With a protocol-2 car the APPENDs come through one zstd stream per connection (inflated
+within ``max_frame``) and MCAP chunks as their content (APPEND_CODED, re-created exactly
+or refused with ERROR ``coding``). Queued commands go out on connect and again until
+answered or expired. An optional ``--http`` port serves a small JSON view.
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
-import hmac
 import json
 import logging
 import ssl
@@ -32,6 +32,16 @@ from cloud.catalog import Catalog
 from cloud.storage import LimitError, OffsetError, VehicleStore
 from gateway.core.errors import ConfigError, ProtocolError
 from gateway.uplink import protocol as p
+from gateway.uplink.session import (
+    Admit,
+    Answered,
+    Close,
+    CloudPolicy,
+    CloudSession,
+    Send,
+    Store,
+    Verify,
+)
 from gateway.uplink.stream import is_loopback, read_frame
 
 log = logging.getLogger(__name__)
@@ -87,19 +97,26 @@ class ReceiverConfig:
 
 @dataclass
 class _Conn:
-    """One authenticated connection."""
+    """One authenticated connection: its session and its socket."""
 
-    vehicle: str
+    session: CloudSession
     peer: str
     writer: asyncio.StreamWriter
-    peer_max_frame: int
-    evicted: bool = False
-    sent_commands: dict[str, float] = field(default_factory=dict)
     appended_bytes: int = 0
     recompressor: Any = None  # for APPEND_CODED; used under the vehicle lock only
     # the catalog's lengths lag the files (the truth) by at most CATALOG_LAG_S
     catalog_due: dict[str, int] = field(default_factory=dict)  # key -> length not yet noted
     catalog_t: float = 0.0
+
+    @property
+    def vehicle(self) -> str:
+        """The vehicle this connection authenticated as."""
+        return self.session.vehicle
+
+    @property
+    def evicted(self) -> bool:
+        """A newer connection of the vehicle took over."""
+        return self.session.evicted
 
 
 class Receiver:
@@ -109,6 +126,9 @@ class Receiver:
         self.cfg = cfg
         self.ssl_context()  # refuse plaintext off loopback before touching any state
         self.catalog = Catalog(cfg.data_dir)
+        self.policy = CloudPolicy(cfg.tokens, cfg.server_name, cfg.max_frame, cfg.heartbeat_s,
+                                  cfg.handshake_timeout_s, cfg.prompt, cfg.compression,
+                                  cfg.command_resend_s)
         self._live: dict[str, _Conn] = {}
         self._locks: dict[str, asyncio.Lock] = {}
         self._stores: dict[str, VehicleStore] = {}
@@ -208,38 +228,15 @@ class Receiver:
         finally:
             self.wire_bytes_in += dec.wire_bytes - before
 
-    def _reject(self, writer: asyncio.StreamWriter, peer: str, code: str, reason: str,
-                segment: str | None = None) -> None:
-        log.warning("rejected %s: %s: %s", peer, code, reason)
-        self.rejections.append(f"{code}: {reason}")
+    def _refuse(self, writer: asyncio.StreamWriter, peer: str, close: Close) -> None:
+        """Send the session's refusal (an ERROR), counted for health; the caller closes."""
+        if close.refusal is None:
+            return
+        log.warning("rejected %s: %s", peer, close.reason)
+        self.rejections.append(close.reason)
         del self.rejections[:-100]
         with contextlib.suppress(Exception):
-            writer.write(p.encode(p.Error(code, reason, segment)))
-
-    def _auth(self, hello: p.Hello, peercert: Any = None) -> str:
-        """"" when ``hello`` may proceed, else the reason.
-
-        A verified client certificate must name the HELLO vehicle (DNS SAN or CN) and then
-        stands for the token; without one the token decides.
-        """
-        if peercert:
-            names = {v for k, v in peercert.get("subjectAltName", ()) if k == "DNS"}
-            names |= {v for rdn in peercert.get("subject", ()) for k, v in rdn
-                      if k == "commonName"}
-            if hello.vehicle not in names:
-                return (f"client certificate for {sorted(names)} does not match vehicle "
-                        f"{hello.vehicle!r}")
-            return ""
-        tokens = self.cfg.tokens
-        if tokens is None:
-            return ""
-        expected = tokens.get(hello.vehicle)
-        if expected is None:
-            return f"unknown vehicle {hello.vehicle!r}"
-        if hello.token is None or not hmac.compare_digest(hello.token.encode(),
-                                                          expected.encode()):
-            return f"wrong token for vehicle {hello.vehicle!r}"
-        return ""
+            writer.write(p.encode(close.refusal))
 
     async def _handle(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter
                       ) -> None:
@@ -248,6 +245,7 @@ class Receiver:
         self._tasks.add(task)
         peername = writer.get_extra_info("peername")
         peer = f"{peername[0]}:{peername[1]}" if peername else "?"
+        session = CloudSession(self.policy, writer.get_extra_info("peercert"))
         conn: _Conn | None = None
         helpers: list[asyncio.Task[Any]] = []
         dec = p.FrameDecoder(self.cfg.max_frame)
@@ -255,22 +253,19 @@ class Receiver:
             try:
                 hello = await self._read(reader, dec, self.cfg.handshake_timeout_s)
             except TimeoutError:
-                self._reject(writer, peer, "limit", "no HELLO within the handshake timeout "
-                             f"of {self.cfg.handshake_timeout_s:g} s")
+                self._refuse(writer, peer, session.timed_out(self.cfg.handshake_timeout_s))
                 return
             except ProtocolError as exc:
-                self._reject(writer, peer, "protocol", f"bad HELLO frame: {exc}")
+                self._refuse(writer, peer, session.frame_error(exc))
                 return
-            if not isinstance(hello, p.Hello):
-                self._reject(writer, peer, "protocol",
-                             f"expected HELLO, got {type(hello).__name__}")
+            actions = session.receive(hello, time.time_ns())
+            if not isinstance(actions[0], Admit):
+                for a in actions:
+                    if isinstance(a, Close):
+                        self._refuse(writer, peer, a)
                 return
-            why = self._auth(hello, writer.get_extra_info("peercert"))
-            if why:
-                self._reject(writer, peer, "auth", why)
-                return
-            conn = _Conn(hello.vehicle, peer, writer, hello.max_frame)
-            await self._admit(conn, hello, dec)
+            conn = _Conn(session, peer, writer)
+            await self._admit(conn, actions[0].hello, dec)
             helpers = [asyncio.create_task(self._pinger(conn)),
                        asyncio.create_task(self._commander(conn))]
             await self._serve(conn, reader, dec)
@@ -301,11 +296,12 @@ class Receiver:
         old = self._live.get(vehicle)
         self._live[vehicle] = conn
         if old is not None:
-            old.evicted = True
+            close = old.session.evict()
             log.warning("vehicle %s: new connection from %s evicts %s", vehicle, conn.peer,
                         old.peer)
             with contextlib.suppress(Exception):
-                old.writer.write(p.encode(p.Error("busy", "evicted by a newer connection")))
+                assert close.refusal is not None
+                old.writer.write(p.encode(close.refusal))
             old.writer.close()
         store = self._store(vehicle)
         async with self._lock(vehicle):  # an evicted connection's write finishes first
@@ -318,22 +314,15 @@ class Receiver:
         for o in hello.segments:
             self.catalog.segment_update(vehicle, o.segment, lengths[o.segment],
                                         offered=o.durable)
-        zstd = self.cfg.compression and p.COMPRESSION_ZSTD in hello.compression
-        welcome = p.Welcome(self.cfg.server_name, self.cfg.max_frame, self.cfg.heartbeat_s,
-                            {k: v for k, v in lengths.items() if v},
-                            # complete only when the copy really has the sealed length
-                            tuple(sorted(k for k, n in lengths.items()
-                                         if n and complete.get(k) == n)),
-                            self.cfg.prompt, p.COMPRESSION_ZSTD if zstd else "",
-                            zstd and hello.recode == p.RECODE_RECIPE)
-        if zstd:
+        welcome = conn.session.welcome(lengths, complete)
+        if conn.session.zstd:
             dec.enable_decompression()  # the car's next frame may be compressed
         await self._send(conn, welcome)
         log.info("vehicle %s connected from %s (%d segments offered)", vehicle, conn.peer,
                  len(hello.segments))
 
     async def _send(self, conn: _Conn, msg: p.Message) -> None:
-        conn.writer.write(p.encode(msg, max_frame=conn.peer_max_frame))
+        conn.writer.write(p.encode(msg, max_frame=conn.session.peer_max_frame))
         async with asyncio.timeout(3 * self.cfg.heartbeat_s):  # (wait_for swallows cancels)
             await conn.writer.drain()
 
@@ -341,38 +330,35 @@ class Receiver:
                      dec: p.FrameDecoder) -> None:
         idle_s = 3 * self.cfg.heartbeat_s
         store = self._store(conn.vehicle)
-        while not conn.evicted:
+        session = conn.session
+        while not session.evicted:
             try:
                 msg = await self._read(reader, dec, idle_s)
             except TimeoutError:
-                self._reject(conn.writer, conn.peer, "limit",
-                             f"vehicle {conn.vehicle}: nothing received for {idle_s:g} s")
+                self._refuse(conn.writer, conn.peer, session.timed_out(idle_s))
                 return
             except ProtocolError as exc:
-                code = "limit" if isinstance(exc, p.FrameLimitError) else "protocol"
-                self._reject(conn.writer, conn.peer, code, f"vehicle {conn.vehicle}: {exc}")
+                self._refuse(conn.writer, conn.peer, session.frame_error(exc))
                 return
-            if isinstance(msg, (p.Append, p.AppendCoded)):
-                if not await self._append(conn, store, msg):
+            for action in session.receive(msg, time.time_ns()):
+                if isinstance(action, Store):
+                    if not await self._append(conn, store, action.append):
+                        return
+                elif isinstance(action, Verify):
+                    await self._seal(conn, store, action.seal)
+                elif isinstance(action, Send):
+                    await self._send(conn, action.message)
+                elif isinstance(action, Answered):
+                    result = action.result
+                    if self.catalog.command_answered(conn.vehicle, result.id, result.ok,
+                                                     dict(result.result)):
+                        log.info("vehicle %s answered command %s: ok=%s %s", conn.vehicle,
+                                 result.id, result.ok, json.dumps(dict(result.result))[:200])
+                elif isinstance(action, Close):
+                    if action.refusal is None:
+                        log.info("%s", action.reason)
+                    self._refuse(conn.writer, conn.peer, action)
                     return
-            elif isinstance(msg, p.Seal):
-                await self._seal(conn, store, msg)
-            elif isinstance(msg, p.Ping):
-                await self._send(conn, p.Pong(msg.t_ns, time.time_ns()))
-            elif isinstance(msg, p.Pong):
-                pass
-            elif isinstance(msg, p.CommandResult):
-                if self.catalog.command_answered(conn.vehicle, msg.id, msg.ok,
-                                                 dict(msg.result)):
-                    log.info("vehicle %s answered command %s: ok=%s %s", conn.vehicle,
-                             msg.id, msg.ok, json.dumps(dict(msg.result))[:200])
-            elif isinstance(msg, p.Error):
-                log.info("vehicle %s closes: %s: %s", conn.vehicle, msg.code, msg.reason)
-                return
-            else:
-                self._reject(conn.writer, conn.peer, "protocol", f"vehicle {conn.vehicle}: "
-                             f"unexpected {type(msg).__name__} after the handshake")
-                return
 
     async def _append(self, conn: _Conn, store: VehicleStore,
                       msg: p.Append | p.AppendCoded) -> bool:
@@ -384,29 +370,29 @@ class Receiver:
                 durable, written, carried = await asyncio.to_thread(self._store_append,
                                                                     conn, store, msg)
                 self.data_bytes_in += carried
-            except p.CodingError as exc:
-                self._reject(conn.writer, conn.peer, "coding", str(exc), msg.segment)
-                return False
-            except p.FrameLimitError as exc:
-                self._reject(conn.writer, conn.peer, "limit", str(exc))
-                return False
-            except OffsetError as exc:
-                self._reject(conn.writer, conn.peer, "offset", str(exc), msg.segment)
-                return False
-            except LimitError as exc:
-                self._reject(conn.writer, conn.peer, "limit", str(exc))
-                return False
-            except OSError as exc:
-                log.error("vehicle %s: storing %s failed: %s", conn.vehicle, msg.segment, exc)
-                self._reject(conn.writer, conn.peer, "shutdown", f"cloud storage failed: {exc}")
+            except (p.CodingError, p.FrameLimitError, OffsetError, LimitError, OSError) as exc:
+                self._refuse(conn.writer, conn.peer, self._store_failure(conn, msg, exc))
                 return False
             if written:
                 conn.appended_bytes += written
                 conn.catalog_due[msg.segment] = durable
                 if time.monotonic() - conn.catalog_t >= CATALOG_LAG_S:
                     self._note_lengths(conn)
-        await self._send(conn, p.Ack(msg.segment, durable))
+        await self._send(conn, conn.session.stored(msg.segment, durable).message)
         return True
+
+    @staticmethod
+    def _store_failure(conn: _Conn, msg: p.Append | p.AppendCoded, exc: Exception) -> Close:
+        """What a failed store tells the car, by what failed."""
+        s = conn.session
+        if isinstance(exc, p.CodingError):
+            return s.refuse("coding", str(exc), msg.segment)
+        if isinstance(exc, OffsetError):
+            return s.refuse("offset", str(exc), msg.segment)
+        if isinstance(exc, (p.FrameLimitError, LimitError)):
+            return s.refuse("limit", str(exc))
+        log.error("vehicle %s: storing %s failed: %s", conn.vehicle, msg.segment, exc)
+        return s.refuse("shutdown", f"cloud storage failed: {exc}")
 
     def _note_lengths(self, conn: _Conn) -> None:
         """Write the lengths stored since the last note to the catalog (one per key)."""
@@ -438,7 +424,7 @@ class Receiver:
             log.warning("vehicle %s: seal of %s refused: %s", conn.vehicle, msg.segment, why)
         else:
             log.info("vehicle %s: %s complete (%d B)", conn.vehicle, msg.segment, msg.length)
-        await self._send(conn, p.Sealed(msg.segment, not why, why))
+        await self._send(conn, conn.session.verified(msg, why).message)
 
     async def _pinger(self, conn: _Conn) -> None:
         with contextlib.suppress(Exception):
@@ -450,14 +436,9 @@ class Receiver:
         """Send pending commands now and again until they are answered or expire."""
         try:
             while not conn.evicted:
-                now = time.monotonic()
-                for cmd in self.catalog.pending_commands(conn.vehicle):
-                    last = conn.sent_commands.get(cmd.id)
-                    if last is not None and now - last < self.cfg.command_resend_s:
-                        continue
-                    conn.sent_commands[cmd.id] = now
-                    await self._send(conn, p.Command(cmd.id, cmd.kind, cmd.args,
-                                                     cmd.expires_ns))
+                pending = self.catalog.pending_commands(conn.vehicle)
+                for cmd in conn.session.commands_due(pending, time.monotonic()):
+                    await self._send(conn, cmd)
                     self.catalog.command_sent(cmd.id)
                     log.info("sent command %s (%s) to %s", cmd.id, cmd.kind, conn.vehicle)
                 await asyncio.sleep(self.cfg.command_poll_s)

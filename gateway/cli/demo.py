@@ -14,8 +14,6 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
-import os
-import signal
 import subprocess
 import sys
 import tempfile
@@ -27,6 +25,7 @@ from typing import Any
 
 from cloud.storage import compare
 from firmware_mocks.scenario import PAPER_RESULTS, load_scenario
+from gateway.cli import children
 from gateway.cli.arguments import positive_float
 from gateway.cli.overrides import port_overrides
 from gateway.cli.signals import stop_on_signals
@@ -157,13 +156,7 @@ class _EmulatorProcess:
 
     def finish(self, timeout_s: float = 20.0) -> dict[str, Any]:
         """Stop the child (SIGTERM) and read the plant totals it wrote on its way out."""
-        if self.alive():
-            self.proc.send_signal(signal.SIGTERM)
-        try:
-            self.proc.wait(timeout_s)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            self.proc.wait(5.0)
+        children.end(self.proc, timeout_s)
         try:
             return dict(json.loads(self.truth_path.read_text()))
         except (OSError, ValueError) as exc:
@@ -183,28 +176,19 @@ def _receiver(data: Path, workdir: Path) -> Iterator[int]:
     err = workdir / "cloud.log"
     cmd = [sys.executable, "-m", "gateway.cli", "cloud", "serve", "--listen", "127.0.0.1:0",
            "--data", str(data), "--heartbeat", "5"]
-    with open(err, "wb") as err_f:
-        proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
-                                stderr=err_f, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    proc = children.spawn(cmd, stdout=subprocess.PIPE, stderr=err)
     try:
         assert proc.stdout is not None
         line = proc.stdout.readline()  # {"listen": "127.0.0.1:PORT", ...} once listening
         try:
             port = int(json.loads(line)["listen"].rpartition(":")[2])
         except (ValueError, KeyError, TypeError) as exc:
-            proc.kill()
-            proc.wait(5.0)
+            children.end(proc, 0.0)
             tail = err.read_text(errors="replace").splitlines()[-20:]
             raise DemoError("the cloud receiver did not start:\n" + "\n".join(tail)) from exc
         yield port
     finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-            try:
-                proc.wait(15.0)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait(5.0)
+        children.end(proc)
         if proc.stdout is not None:
             proc.stdout.close()
 
@@ -219,9 +203,7 @@ def _emulator(plan: DemoPlan, epoch: tuple[int, int], workdir: Path
            "--truth-at", repr(plan.duration_s)]
     if plan.seed is not None:
         cmd += ["--seed", str(plan.seed)]
-    with open(err, "wb") as err_f:
-        proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                                stderr=err_f, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    proc = children.spawn(cmd, stdout=subprocess.DEVNULL, stderr=err)
     emu = _EmulatorProcess(proc, {}, truth, err)
     try:
         deadline = time.monotonic() + 30.0
@@ -235,9 +217,7 @@ def _emulator(plan: DemoPlan, epoch: tuple[int, int], workdir: Path
         emu.ports = json.loads(ports_file.read_text())
         yield emu
     finally:
-        if emu.alive():
-            proc.kill()
-            proc.wait(5.0)
+        children.end(proc, 0.0)  # finish() already ended it on the way that works
 
 
 def _run_with_status(gw: Any, plan: DemoPlan, emulator: _EmulatorProcess, out: Any

@@ -7,6 +7,9 @@ full the record is dropped for that sink and counted, and the count is reported 
 ``batch_linger_s`` attribute (the MCAP logger: its data reaches disk only at its next
 flush anyway) is woken for records at most that often (read after every batch, so it may
 change), so records cost no thread wake-up each.
+
+Time (ticks, lingers) comes from an injected ``monotonic`` (seconds; host time by
+default), so tests can drive the Bus with a fake clock and :meth:`Bus.wake` it.
 """
 
 from __future__ import annotations
@@ -60,8 +63,10 @@ class _SinkWorker:
     holds at most ``maxsize`` records.
     """
 
-    def __init__(self, sink: Sink, maxsize: int, tick_s: float, topics: frozenset[str] | None):
+    def __init__(self, sink: Sink, maxsize: int, tick_s: float, topics: frozenset[str] | None,
+                 monotonic: Callable[[], float] = time.monotonic):
         self.sink = sink
+        self._monotonic = monotonic
         self.maxsize = maxsize
         self.stats = SinkStats()
         self.tick_s = tick_s
@@ -127,6 +132,11 @@ class _SinkWorker:
         with self._lock:
             return len(self._items) + self._in_flight
 
+    def wake(self) -> None:
+        """Make the thread look at the time again now (its clock may have jumped)."""
+        with self._cond:
+            self._cond.notify()
+
     def request_stop(self) -> None:
         """Ask the thread to handle what is queued now, tick once and end."""
         with self._cond:
@@ -138,7 +148,7 @@ class _SinkWorker:
         cond = self._cond
         with cond:
             while not self._stopping:
-                now = time.monotonic()
+                now = self._monotonic()
                 if now >= next_tick:
                     break
                 n = len(self._items)
@@ -157,7 +167,7 @@ class _SinkWorker:
 
     def _run(self) -> None:
         # Ticks come at least every tick_s, also under constant load: timers must fire.
-        self._next_tick = time.monotonic() + self.tick_s
+        self._next_tick = self._monotonic() + self.tick_s
         linger_until = 0.0
         while True:
             batch, stopping = self._next_batch(self._next_tick, linger_until)
@@ -166,14 +176,14 @@ class _SinkWorker:
                 with self._lock:
                     self._in_flight = 0
                 if self._lingers:
-                    linger_until = time.monotonic() + self.linger_s()
+                    linger_until = self._monotonic() + self.linger_s()
             if stopping:
                 self._tick()
                 return
             self._tick_if_due()
 
     def _tick_if_due(self) -> None:
-        now = time.monotonic()
+        now = self._monotonic()
         if now >= self._next_tick:
             self._tick()
             self._next_tick = now + self.tick_s
@@ -210,9 +220,11 @@ class _SinkWorker:
 class Bus:
     """Publishes records to every subscribed sink; explicit start/stop."""
 
-    def __init__(self, *, queue_size: int = 10_000, tick_s: float = 0.2) -> None:
+    def __init__(self, *, queue_size: int = 10_000, tick_s: float = 0.2,
+                 monotonic: Callable[[], float] = time.monotonic) -> None:
         self._queue_size = queue_size
         self._tick_s = tick_s
+        self._monotonic = monotonic
         self._workers: list[_SinkWorker] = []
         self._lock = threading.Lock()
         self._started = False
@@ -227,6 +239,7 @@ class Bus:
             queue_size or self._queue_size,
             self._tick_s,
             frozenset(topics) if topics is not None else None,
+            self._monotonic,
         )
         with self._lock:
             self._workers = [*self._workers, worker]  # publishers iterate without the lock
@@ -262,6 +275,11 @@ class Bus:
                 wanted = [r for r in records if r.topic in w.topics]
                 if wanted:
                     w.offer_many(wanted)
+
+    def wake(self) -> None:
+        """Wake every sink thread to re-read the time (after a fake clock moved)."""
+        for w in self._workers:
+            w.wake()
 
     def stop(self, timeout_s: float = 10.0) -> None:
         """Let each sink handle what is queued (up to ``timeout_s``), then stop it; the

@@ -21,6 +21,7 @@ from gateway.mcaplog.layout import new_session_id
 from gateway.mcaplog.repair import RepairReport, recover_torn
 from gateway.mcaplog.retention import Retention
 from gateway.mcaplog.sink import McapSink
+from gateway.runtime.commands import CommandHandler
 from gateway.runtime.config import CarConfig
 from gateway.runtime.log_channel import RecordLogHandler
 from gateway.runtime.twin_sink import TWIN_CAR_METADATA
@@ -292,11 +293,14 @@ class Gateway:
                                   u.rate_bytes_s, compression=u.compression,
                                   compression_level=u.compression_level, recode=u.recode)
         logger = self.logger
-        return UplinkClient(settings, self.data_dir, str(self.vehicle_id),
-                            live_states=logger.segment_states if logger else list,
-                            live_session=self.session_id, publish=self.bus.publish,
-                            boot_id=str(self.session_id), on_twin_model=self.swap_twin_model,
-                            on_reload_twin=self.reload_twin_model)
+        client = UplinkClient(settings, self.data_dir, str(self.vehicle_id),
+                              live_states=logger.segment_states if logger else list,
+                              live_session=self.session_id, boot_id=str(self.session_id))
+        client.on_command = CommandHandler(
+            self.data_dir / str(self.vehicle_id), uplink=client, publish=self.bus.publish,
+            on_twin_model=self.swap_twin_model, on_reload_twin=self.reload_twin_model,
+            now_ns=client.now_ns)
+        return client
 
     def _on_durable(self, state: Any) -> None:
         if self.uplink is not None:

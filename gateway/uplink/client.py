@@ -1,49 +1,55 @@
 """The gateway's uplink client: ships the MCAP segments to the cloud, takes commands back.
 
-An asyncio loop on its own thread, owned by the runtime. Per connection: HELLO with
-the token and every unconfirmed segment, resume from the WELCOME lengths, APPEND up to
-the logger's durable length (never further) within a window of unacked bytes, live
-segment first and the backlog oldest first, SEAL once a sealed segment is fully acked,
-and ``mark_confirmed`` on ``SEALED ok``. Heartbeats both ways, TCP keepalive and
-``TCP_USER_TIMEOUT`` detect a dead link; reconnects use capped exponential backoff.
-With a protocol-2 cloud the APPENDs go through one zstd stream per connection, MCAP
-chunks as their content (APPEND_CODED, :mod:`gateway.uplink.coding`).
+An asyncio loop on its own thread, owned by the runtime, around the sans-IO
+:class:`gateway.uplink.session.CarSession`, which decides what goes next: HELLO with the
+token and every unconfirmed segment, resume from the WELCOME lengths, APPEND up to the
+logger's durable length (never further) within a window of unacked bytes, live segment
+first and the backlog oldest first, SEAL once a sealed segment is fully acked, and
+confirmation on ``SEALED ok``. This loop does the I/O: the socket, reading segment
+bytes, ``mark_confirmed`` on disk, heartbeats, TCP keepalive and ``TCP_USER_TIMEOUT``
+against a dead link, reconnects with capped exponential backoff. With a protocol-2 cloud
+the APPENDs go through one zstd stream per connection, MCAP chunks as their content
+(APPEND_CODED, :mod:`gateway.uplink.coding`). Commands from the cloud go to
+``on_command`` (the runtime's :class:`gateway.runtime.commands.CommandHandler`).
 """
 
 from __future__ import annotations
 
 import asyncio
-import base64
 import contextlib
-import hashlib
-import json
 import logging
 import os
 import socket
 import ssl
 import threading
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from gateway.core.backoff import Backoff
-from gateway.core.errors import ConfigError, ProtocolError, SungateError
-from gateway.core.record import Record
+from gateway.core.errors import ConfigError, ProtocolError
 from gateway.mcaplog.layout import file_sha256, software_version
 from gateway.mcaplog.repair import is_sealed
 from gateway.mcaplog.retention import list_segments, mark_confirmed
 from gateway.mcaplog.sink import SegmentState
 from gateway.uplink import protocol as p
 from gateway.uplink.coding import McapCoder
+from gateway.uplink.session import (
+    Action,
+    CarSession,
+    Close,
+    Confirm,
+    RunCommand,
+    Send,
+    segment_key,
+)
 from gateway.uplink.stream import is_loopback
 from gateway.uplink.stream import read_frame as _read
 
 log = logging.getLogger(__name__)
 
-APPLIED_FILE = ".uplink-commands.jsonl"  # in the vehicle directory; ids applied, answers
-MAX_OFFERS = 2000  # segments listed in HELLO (about 300 kB of JSON)
 
 
 @dataclass
@@ -92,30 +98,12 @@ class UplinkSettings:
         return None
 
 
-@dataclass
-class _Seg:
-    """What the client knows of one segment: local state and the cloud's."""
-
-    key: str
-    path: Path
-    durable: int
-    sealed: bool
-    sha256: str | None
-    live: bool = False
-    acked: int = 0  # the cloud's durable length (this connection's view)
-    sent: int = 0
-    seal_sent: bool = False
-    confirmed: bool = False
-    conflict: str = ""
-    offset_errors: int = 0
+CommandHandler = Callable[[p.Command], p.CommandResult]
 
 
-def segment_key(path: Path) -> str:
-    """``<session>/seg-NNNNNN.mcap`` of a segment path."""
-    return f"{path.parent.name}/{path.name}"
-
-
-CommandHandler = Callable[[p.Command], tuple[bool, dict[str, Any]]]
+def _no_commands(cmd: p.Command) -> p.CommandResult:
+    """The answer of an uplink that was given no command handler."""
+    return p.CommandResult(cmd.id, False, {"error": "this gateway applies no commands"})
 
 
 @dataclass
@@ -127,16 +115,9 @@ class UplinkClient:
     vehicle_id: str
     live_states: Callable[[], list[SegmentState]] = list
     live_session: str | None = None
-    publish: Callable[[Record], None] | None = None
-    on_set_config: Callable[[str, Any], dict[str, Any]] | None = None
-    # The twin: a pushed model file's bytes to hot-swap, and a reload of the configured
-    # one; each returns what it swapped in, or raises ValueError saying why not.
-    on_twin_model: Callable[[bytes], dict[str, Any]] | None = None
-    on_reload_twin: Callable[[], dict[str, Any]] | None = None
+    on_command: CommandHandler = _no_commands
     now_ns: Callable[[], int] = time.time_ns
     boot_id: str = ""
-    _segs: dict[str, _Seg] = field(default_factory=dict)
-    _applied: dict[str, dict[str, Any]] = field(default_factory=dict)
     _status: dict[str, Any] = field(default_factory=dict)
     _status_lock: threading.Lock = field(default_factory=threading.Lock)
     _drained: threading.Event = field(default_factory=threading.Event)
@@ -145,27 +126,22 @@ class UplinkClient:
     _wake: asyncio.Event | None = None
     _task: asyncio.Task[None] | None = None
     _stopping: bool = False
-    _connected: bool = False
     _connections: int = 0
-    _acked_bytes: int = 0
     _last_error: str = ""
-    _prompt: str = ""
-    _rtt_ms: float | None = None
     _config_changes: dict[str, Any] = field(default_factory=dict)
     _unsealed_warned: set[str] = field(default_factory=set)
     _allowance: float = 0.0
     _refill_t: float = 0.0
     _coder: McapCoder = field(default_factory=McapCoder)
-    _recode_refused: bool = False  # the cloud could not re-create a coded piece
     _compression: str = ""  # of the current connection
     _wire_bytes: int = 0  # APPEND frames as sent (after compression)
     _data_bytes: int = 0  # segment bytes those frames carried
 
     def __post_init__(self) -> None:
-        p.check_id(self.vehicle_id, "vehicle id")
+        self.session = CarSession(self.vehicle_id, self.settings.window_bytes,
+                                  self.settings.bulk_threshold_bytes)
         self.settings.ssl_context()  # fail early on a bad CA or a plaintext remote
         self.vehicle_dir = Path(self.data_dir) / self.vehicle_id
-        self._load_applied()
         self._publish_status()
 
     # -- threads' API ------------------------------------------------------------------
@@ -214,6 +190,25 @@ class UplinkClient:
         """True when every segment known to the uplink is confirmed."""
         return self._drained.is_set()
 
+    # -- what commands may change (gateway.runtime.commands.UplinkControls) -------------
+
+    def show_prompt(self, text: str) -> None:
+        """A prompt from the cloud, shown in the status."""
+        self.session.prompt = text
+
+    def apply_setting(self, key: str, value: Any) -> dict[str, Any] | None:
+        """A ``set_config`` of an ``uplink.*`` key applied live; None for other keys."""
+        self._config_changes[key] = value
+        s = self.settings
+        number = isinstance(value, (int, float)) and not isinstance(value, bool)
+        if key == "uplink.heartbeat_s" and number and 1 <= value <= 3600:
+            s.heartbeat_s = float(value)
+            return {"key": key, "applied": True, "note": "from the next connection"}
+        if key == "uplink.window_bytes" and number and value >= 1024:
+            s.window_bytes = self.session.window_bytes = int(value)
+            return {"key": key, "applied": True}
+        return None
+
     # -- the loop thread ---------------------------------------------------------------
 
     def _run(self) -> None:
@@ -242,11 +237,11 @@ class UplinkClient:
             except ConfigError as exc:
                 self._last_error = str(exc)
                 log.error("uplink: %s", exc)
-            self._connected = False
+            self.session.disconnected()
             self._publish_status()
             if self._stopping:
                 break
-            if healthy[0]:
+            if healthy[0] or self.session.healthy:
                 backoff.reset()
             delay = backoff.next_delay()
             with contextlib.suppress(TimeoutError):
@@ -271,32 +266,21 @@ class UplinkClient:
         dec = p.FrameDecoder(s.max_frame)
         try:
             _tune_socket(writer.get_extra_info("socket"), s.heartbeat_s)
-            for st in self.live_states():
-                self._track(st.path, st.durable_bytes, st.sealed, st.sha256, live=True)
-            # HELLO must fit one frame: offer the first MAX_OFFERS in shipping order; a
-            # segment not offered starts at 0 and the cloud's (cumulative) ACK skips ahead.
-            offers = tuple(p.SegmentOffer(g.key, g.durable, g.sealed, g.sha256 if g.sealed
-                                          else None)
-                           for g in self._order()[:MAX_OFFERS])
-            compression = (p.COMPRESSION_ZSTD,) if s.compression == p.COMPRESSION_ZSTD \
-                else ()
-            recode = p.RECODE_RECIPE if s.recode and not self._recode_refused else ""
-            writer.write(p.encode(p.Hello(self.vehicle_id, s.token, self.boot_id,
-                                          f"sungate {software_version()}", s.max_frame,
-                                          offers, compression, recode)))
+            self._track_live()
+            compression = s.compression == p.COMPRESSION_ZSTD
+            hello = self.session.hello(token=s.token, boot_id=self.boot_id,
+                                       software=f"sungate {software_version()}",
+                                       max_frame=s.max_frame, compression=compression,
+                                       recode=s.recode)
+            writer.write(p.encode(hello))
             await writer.drain()
             welcome = await _read(reader, dec, s.connect_timeout_s)
-            if isinstance(welcome, p.Error):
-                raise ProtocolError(f"cloud refused the connection: {welcome.code}: "
-                                    f"{welcome.reason}")
-            if not isinstance(welcome, p.Welcome):
-                raise ProtocolError(f"expected WELCOME, got {type(welcome).__name__}")
-            self._welcome(welcome)
-            zstd = welcome.compression == p.COMPRESSION_ZSTD and bool(compression)
+            self._carry_out(self.session.handshake(welcome), writer, None)
+            assert isinstance(welcome, p.Welcome)
+            zstd = welcome.compression == p.COMPRESSION_ZSTD and compression
             enc = p.FrameEncoder(s.compression_level if zstd else None, s.bulk_level)
-            coded = zstd and welcome.recode and bool(recode)
+            coded = zstd and welcome.recode and bool(hello.recode)
             self._compression = ("zstd+recode" if coded else "zstd") if zstd else ""
-            self._connected = True
             self._connections += 1
             self._last_error = ""
             self._publish_status()
@@ -304,8 +288,7 @@ class UplinkClient:
             out_max = min(welcome.max_frame, s.max_frame)
             log.info("uplink connected to %s:%d (%s)%s", s.host, s.port, welcome.server,
                      f"; prompt: {welcome.prompt}" if welcome.prompt else "")
-            tasks = [asyncio.create_task(self._receive(reader, writer, enc, dec, heartbeat,
-                                                       healthy)),
+            tasks = [asyncio.create_task(self._receive(reader, writer, enc, dec, heartbeat)),
                      asyncio.create_task(self._ship(writer, enc, out_max, coded)),
                      asyncio.create_task(self._heartbeat(writer, enc, heartbeat))]
             t0 = time.monotonic()
@@ -329,15 +312,35 @@ class UplinkClient:
                 async with asyncio.timeout(1):
                     await writer.wait_closed()
 
+    def _carry_out(self, actions: list[Action], writer: asyncio.StreamWriter,
+                   enc: p.FrameEncoder | None) -> None:
+        """Do what the session asked: send, confirm on disk, run a command, close."""
+        for action in actions:
+            if isinstance(action, Send):
+                writer.write(enc.encode(action.message) if enc is not None
+                             else p.encode(action.message))
+            elif isinstance(action, Confirm):
+                self._confirm(action)
+            elif isinstance(action, RunCommand):
+                result = self.on_command(action.command)
+                self._publish_status()
+                writer.write(enc.encode(result) if enc is not None else p.encode(result))
+            elif isinstance(action, Close):
+                raise ProtocolError(action.reason)
+
     # -- segments ----------------------------------------------------------------------
+
+    def _track_live(self) -> None:
+        for st in self.live_states():
+            self.session.track(st.path, st.durable_bytes, st.sealed, st.sha256, live=True)
 
     def _rescan(self) -> None:
         """Track the live session's states and every unconfirmed segment on disk."""
-        for st in self.live_states():
-            self._track(st.path, st.durable_bytes, st.sealed, st.sha256, live=True)
+        self._track_live()
+        known = self.session.segments
         for sf in list_segments(self.vehicle_dir):
             key = segment_key(sf.path)
-            if sf.confirmed or key in self._segs or sf.path.parent.name == self.live_session:
+            if sf.confirmed or key in known or sf.path.parent.name == self.live_session:
                 continue
             if not is_sealed(sf.path):
                 if key not in self._unsealed_warned:
@@ -345,101 +348,62 @@ class UplinkClient:
                     log.warning("uplink: %s is not sealed (torn?); not shipped until it is "
                                 "recovered", sf.path)
                 continue
-            self._track(sf.path, sf.bytes, True, file_sha256(sf.path))
+            self.session.track(sf.path, sf.bytes, True, file_sha256(sf.path))
 
-    def _track(self, path: Path, durable: int, sealed: bool, sha: str | None, *,
-               live: bool = False) -> None:
-        key = segment_key(path)
-        g = self._segs.get(key)
-        if g is None:
-            self._segs[key] = _Seg(key, path, durable, sealed, sha, live)
-            return
-        if g.sealed and not sealed:
-            return
-        g.durable, g.sealed, g.sha256, g.live = durable, sealed, sha, live or g.live
-
-    def _welcome(self, w: p.Welcome) -> None:
-        self._prompt = w.prompt or self._prompt
-        for g in self._segs.values():
-            g.acked = g.sent = w.segments.get(g.key, 0)
-            g.seal_sent = False
-            if g.conflict or g.confirmed:
-                continue
-            if g.acked > g.durable and g.sealed:
-                g.conflict = (f"the cloud holds {g.acked} B of {g.key} but the car's sealed "
-                              f"copy has {g.durable} B")
-                log.error("uplink: %s", g.conflict)
-            elif g.key in w.complete and g.sealed and g.acked == g.durable and g.sha256:
-                self._confirm(g)
-
-    def _confirm(self, g: _Seg) -> None:
-        assert g.sha256 is not None
+    def _confirm(self, c: Confirm) -> None:
         try:
-            mark_confirmed(g.path, g.sha256)
+            mark_confirmed(c.path, c.sha256)
         except OSError as exc:
-            log.error("uplink: cannot mark %s confirmed: %s", g.path, exc)
+            log.error("uplink: cannot mark %s confirmed: %s", c.path, exc)
             return
-        g.confirmed = True
-        self._coder.forget(g.key)
-        log.info("uplink: %s confirmed by the cloud (%d B)", g.key, g.durable)
-
-    def _order(self) -> list[_Seg]:
-        """Live unsealed segment first, then the rest oldest first."""
-        pending = [g for g in self._segs.values() if not g.confirmed and not g.conflict]
-        return sorted(pending, key=lambda g: (not (g.live and not g.sealed), g.key))
-
-    def _inflight(self) -> int:
-        return sum(g.sent - g.acked for g in self._segs.values() if g.sent > g.acked)
+        self.session.confirmed(c.key)
+        self._coder.forget(c.key)
+        log.info("uplink: %s confirmed by the cloud (%d B)", c.key,
+                 self.session.segments[c.key].durable)
 
     async def _ship(self, writer: asyncio.StreamWriter, enc: p.FrameEncoder,
                     max_frame: int, coded: bool) -> None:
         assert self._wake is not None
+        session = self.session
         # a compressed payload must fit the frame whatever the data (ZSTD_compressBound)
         budget = p.compressed_budget(max_frame) if enc.compressing else max_frame
+
+        def capacity(key: str) -> int:
+            return McapCoder.literal_capacity(key, budget) if coded else \
+                p.append_capacity(key, budget)
+
         last_scan = time.monotonic()
         while True:
-            for st in self.live_states():
-                self._track(st.path, st.durable_bytes, st.sealed, st.sha256, live=True)
+            self._track_live()
             if time.monotonic() - last_scan > 10:
                 last_scan = time.monotonic()
                 self._rescan()
-            window = self.settings.window_bytes
-            order = self._order()
-            behind = sum(max(0, g.durable - g.sent) for g in order)  # unsent, all segments
-            for g in order:
-                cap = McapCoder.literal_capacity(g.key, budget) if coded else \
-                    p.append_capacity(g.key, budget)
-                while g.sent < g.durable and (room := window - self._inflight()) > 0:
-                    n = min(cap, g.durable - g.sent, room)
-                    n = await self._throttle(n)
-                    data = _pread(g.path, g.sent, n)
-                    if len(data) < n:
-                        g.conflict = (f"{g.path} is shorter ({g.sent + len(data)} B) than its "
-                                      f"durable length {g.durable} B")
-                        log.error("uplink: %s", g.conflict)
-                        break
-                    msg: p.Message
-                    if coded:
-                        path = g.path
-                        pieces, n = self._coder.pieces(
-                            g.key, g.sent, data, lambda o, k, f=path: _pread(f, o, k), budget)
-                        msg = p.AppendCoded(g.key, g.sent, pieces)
-                    else:
-                        msg = p.Append(g.key, g.sent, data)
-                    # far behind (catching up): the fast stream, so the compressor is
-                    # not the bottleneck; else the live stream's better ratio
-                    bulk = behind > self.settings.bulk_threshold_bytes
-                    behind -= n
-                    frame = enc.encode(msg, max_frame=max_frame, compress=True, bulk=bulk)
-                    self._wire_bytes += len(frame)
-                    self._data_bytes += n
-                    writer.write(frame)
-                    g.sent += n
-                    await writer.drain()
-                if g.sealed and not g.seal_sent and g.acked == g.durable and g.sha256:
-                    writer.write(enc.encode(p.Seal(g.key, g.durable, g.sha256)))
-                    g.seal_sent = True
-                    await writer.drain()
+            while (plan := session.next_append(capacity)) is not None:
+                n = await self._throttle(plan.n)
+                data = _pread(plan.path, plan.offset, n)
+                if len(data) < n:
+                    session.short_read(plan.key, len(data))
+                    continue
+                msg: p.Message
+                if coded:
+                    path = plan.path
+                    pieces, n = self._coder.pieces(
+                        plan.key, plan.offset, data, lambda o, k, f=path: _pread(f, o, k),
+                        budget)
+                    msg = p.AppendCoded(plan.key, plan.offset, pieces)
+                else:
+                    msg = p.Append(plan.key, plan.offset, data)
+                # far behind (catching up): the fast stream, so the compressor is not the
+                # bottleneck; else the live stream's better ratio
+                frame = enc.encode(msg, max_frame=max_frame, compress=True, bulk=plan.bulk)
+                self._wire_bytes += len(frame)
+                self._data_bytes += n
+                writer.write(frame)
+                session.appended(plan.key, n)
+                await writer.drain()
+            while (seal := session.next_seal()) is not None:
+                writer.write(enc.encode(seal))
+                await writer.drain()
             self._publish_status()  # before drained is set: drain() callers read status
             self._check_drained()
             with contextlib.suppress(TimeoutError):
@@ -463,10 +427,7 @@ class UplinkClient:
             await asyncio.sleep((n - self._allowance) / rate)
 
     def _check_drained(self) -> None:
-        live = self.live_states()
-        done = all(st.sealed for st in live) and all(
-            g.confirmed for g in self._segs.values())
-        if done:
+        if self.session.drained(all(st.sealed for st in self.live_states())):
             self._drained.set()
         else:
             self._drained.clear()
@@ -474,8 +435,7 @@ class UplinkClient:
     # -- incoming ----------------------------------------------------------------------
 
     async def _receive(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter,
-                       enc: p.FrameEncoder, dec: p.FrameDecoder, heartbeat_s: float,
-                       healthy: list[bool]) -> None:
+                       enc: p.FrameEncoder, dec: p.FrameDecoder, heartbeat_s: float) -> None:
         assert self._wake is not None
         while True:
             try:
@@ -483,43 +443,12 @@ class UplinkClient:
             except TimeoutError:
                 raise TimeoutError(f"no frame from the cloud for {3 * heartbeat_s:g} s "
                                    "(dead link)") from None
-            if isinstance(msg, p.Ack):
-                g = self._segs.get(msg.segment)
-                if g is not None and msg.durable > g.acked:
-                    self._acked_bytes += msg.durable - g.acked
-                    g.acked = msg.durable
-                    g.sent = max(g.sent, g.acked)
-                    healthy[0] = True
-                self._wake.set()
-            elif isinstance(msg, p.Sealed):
-                g = self._segs.get(msg.segment)
-                if g is not None and msg.ok:
-                    self._confirm(g)
-                elif g is not None:
-                    g.conflict = f"cloud refused the seal of {g.key}: {msg.reason}"
-                    log.error("uplink: %s", g.conflict)
-                self._wake.set()
-            elif isinstance(msg, p.Ping):
-                writer.write(enc.encode(p.Pong(msg.t_ns, self.now_ns())))
-            elif isinstance(msg, p.Pong):
-                self._rtt_ms = max(0.0, (self.now_ns() - msg.echo_t_ns) / 1e6)
-            elif isinstance(msg, p.Command):
-                result = self._command(msg)
-                self._publish_status()
-                writer.write(enc.encode(result))
+            actions = self.session.receive(msg, self.now_ns())
+            self._carry_out(actions, writer, enc)
+            if any(isinstance(a, RunCommand) for a in actions):
                 await writer.drain()
-            elif isinstance(msg, p.Error):
-                g = self._segs.get(msg.segment) if msg.segment else None
-                if g is not None and msg.code == "offset":
-                    g.offset_errors += 1
-                    if g.offset_errors >= 3:
-                        g.conflict = f"cloud keeps refusing {g.key}: {msg.reason}"
-                        log.error("uplink: %s; not shipping it any more", g.conflict)
-                if msg.code == "coding":  # its zstd differs: plain compressed APPENDs
-                    self._recode_refused = True
-                raise ProtocolError(f"cloud closed the connection: {msg.code}: {msg.reason}")
-            else:
-                raise ProtocolError(f"unexpected {type(msg).__name__} from the cloud")
+            if isinstance(msg, (p.Ack, p.Sealed)):
+                self._wake.set()
 
     async def _heartbeat(self, writer: asyncio.StreamWriter, enc: p.FrameEncoder,
                          heartbeat_s: float) -> None:
@@ -529,130 +458,13 @@ class UplinkClient:
                 await writer.drain()
             await asyncio.sleep(heartbeat_s)
 
-    # -- commands ----------------------------------------------------------------------
-
-    def _load_applied(self) -> None:
-        path = self.vehicle_dir / APPLIED_FILE
-        try:
-            lines = path.read_text(encoding="utf-8").splitlines()
-        except FileNotFoundError:
-            return
-        except OSError as exc:
-            log.warning("uplink: cannot read %s: %s", path, exc)
-            return
-        for line in lines[-1000:]:
-            with contextlib.suppress(ValueError, KeyError, TypeError):
-                entry = json.loads(line)
-                self._applied[entry["id"]] = entry
-
-    def _remember(self, entry: dict[str, Any]) -> None:
-        self._applied[entry["id"]] = entry
-        path = self.vehicle_dir / APPLIED_FILE
-        try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            with open(path, "a", encoding="utf-8") as f:
-                f.write(json.dumps(entry, separators=(",", ":")) + "\n")
-                f.flush()
-                os.fsync(f.fileno())
-        except OSError as exc:
-            log.error("uplink: cannot record applied command %s: %s", entry["id"], exc)
-
-    def _command(self, cmd: p.Command) -> p.CommandResult:
-        """Apply ``cmd`` once (by id), log it on /uplink/commands, and answer."""
-        entry = self._applied.get(cmd.id)
-        if entry is None:
-            now = self.now_ns()
-            if cmd.expires_ns and now > cmd.expires_ns:
-                ok, result = False, {"error": "expired before delivery; not applied"}
-            else:
-                try:
-                    ok, result = self._apply(cmd)
-                except Exception as exc:  # a failing command is an answer, not a crash
-                    log.exception("uplink: command %s (%s) failed", cmd.id, cmd.kind)
-                    ok, result = False, {"error": f"{type(exc).__name__}: {exc}"}
-            entry = {"id": cmd.id, "kind": cmd.kind, "args": dict(cmd.args), "ok": ok,
-                     "result": result, "t_ns": now}
-            self._remember(entry)
-            if self.publish is not None:
-                self.publish(Record("/uplink/commands", now,
-                                    {"id": cmd.id, "kind": cmd.kind, "args": dict(cmd.args),
-                                     "ok": ok, "result": result}))
-            log.info("uplink: command %s (%s) applied: ok=%s", cmd.id, cmd.kind, ok)
-        return p.CommandResult(cmd.id, bool(entry["ok"]), entry["result"])
-
-    def _apply(self, cmd: p.Command) -> tuple[bool, dict[str, Any]]:
-        args: Mapping[str, Any] = cmd.args
-        if cmd.kind == "ping":
-            return True, {"pong": True, "t_ns": self.now_ns()}
-        if cmd.kind == "show_prompt":
-            text = args.get("text")
-            if not isinstance(text, str):
-                return False, {"error": "show_prompt needs a string 'text'"}
-            self._prompt = text
-            log.warning("prompt from the cloud: %s", text)
-            return True, {"shown": True}
-        if cmd.kind == "set_config":
-            key, value = args.get("key"), args.get("value")
-            if not isinstance(key, str):
-                return False, {"error": "set_config needs a string 'key'"}
-            return True, self._set_config(key, value)
-        if cmd.kind == "reload_twin":
-            if self.on_reload_twin is None:
-                return False, {"error": "this gateway runs no twin"}
-            try:
-                return True, self.on_reload_twin()
-            except (OSError, ValueError, SungateError) as exc:
-                return False, {"error": f"twin model not reloaded: {exc}"}
-        if cmd.kind == "twin-model":
-            return self._twin_model(args)
-        return False, {"error": f"unknown command kind {cmd.kind!r}"}
-
-    def _twin_model(self, args: Mapping[str, Any]) -> tuple[bool, dict[str, Any]]:
-        """A model file pushed from the cloud: checked against its sha256, then swapped."""
-        if self.on_twin_model is None:
-            return False, {"error": "this gateway runs no twin"}
-        encoded, digest = args.get("model_b64"), args.get("sha256")
-        if not isinstance(encoded, str) or not isinstance(digest, str):
-            return False, {"error": "twin-model needs 'model_b64' and 'sha256' strings"}
-        try:
-            data = base64.b64decode(encoded, validate=True)
-        except ValueError as exc:
-            return False, {"error": f"model_b64 is not base64: {exc}"}
-        if hashlib.sha256(data).hexdigest() != digest.lower():
-            return False, {"error": "the model's sha256 does not match; not swapped"}
-        try:
-            return True, self.on_twin_model(data)
-        except (ValueError, SungateError) as exc:
-            return False, {"error": f"not a usable twin model: {exc}"}
-
-    def _set_config(self, key: str, value: Any) -> dict[str, Any]:
-        self._config_changes[key] = value
-        s = self.settings
-        number = isinstance(value, (int, float)) and not isinstance(value, bool)
-        if key == "uplink.heartbeat_s" and number and 1 <= value <= 3600:
-            s.heartbeat_s = float(value)
-            return {"key": key, "applied": True, "note": "from the next connection"}
-        if key == "uplink.window_bytes" and number and value >= 1024:
-            s.window_bytes = int(value)
-            return {"key": key, "applied": True}
-        if self.on_set_config is not None:
-            return self.on_set_config(key, value)
-        return {"key": key, "applied": False, "recorded": True, "restart_required": True}
-
     # -- status ------------------------------------------------------------------------
 
     def _publish_status(self) -> None:
-        segs = list(self._segs.values())
-        pending = [g for g in segs if not g.confirmed]
         st = {"configured": True, "server": f"{self.settings.host}:{self.settings.port}",
-              "connected": self._connected, "reconnects": max(0, self._connections - 1),
+              **self.session.status(),
+              "reconnects": max(0, self._connections - 1),
               "connections": self._connections,
-              "backlog_bytes": sum(max(0, g.durable - g.acked) for g in pending),
-              "acked_bytes": self._acked_bytes,
-              "segments_confirmed": len(segs) - len(pending),
-              "segments_pending": len(pending),
-              "conflicts": [g.conflict for g in segs if g.conflict],
-              "rtt_ms": self._rtt_ms, "prompt": self._prompt,
               "compression": self._compression, "wire_bytes": self._wire_bytes,
               "data_bytes": self._data_bytes,
               "config_changes": dict(self._config_changes), "last_error": self._last_error}

@@ -13,6 +13,7 @@ import pytest
 
 from cloud.receiver import ReceiverConfig, ReceiverThread
 from gateway.mcaplog.sink import SegmentState
+from gateway.runtime.commands import CommandHandler
 from gateway.uplink.client import UplinkClient, UplinkSettings
 
 VEHICLE = "car1"
@@ -123,8 +124,9 @@ class Clients:
         c = UplinkClient(settings(port, **kw), car_dir, VEHICLE,
                          live_states=log.states if log else list,
                          live_session=extra.get("live_session",
-                                                log.session if log else None),
-                         publish=extra.get("publish"))
+                                                log.session if log else None))
+        c.on_command = CommandHandler(car_dir / VEHICLE, uplink=c,
+                                      publish=extra.get("publish"))
         if log is not None:
             log.client = c
         c.start()

@@ -190,16 +190,16 @@ def test_command_queued_offline_delivered_once_and_answered(receiver, clients, c
     # a restarted gateway remembers what it applied
     client.stop()
     again = clients.start(receiver.port, car_dir, log, publish=published.append)
-    assert again._command(p.Command(queued[1].id, "ping")).ok
+    assert again.on_command(p.Command(queued[1].id, "ping")).ok
     assert len(published) == 4
 
 
 def test_live_set_config_and_unknown_kind(receiver, clients, car_dir):
     client = clients.start(receiver.port, car_dir, FakeLog(car_dir))
-    res = client._command(p.Command("c-1", "set_config", {"key": "uplink.window_bytes",
+    res = client.on_command(p.Command("c-1", "set_config", {"key": "uplink.window_bytes",
                                                            "value": 65536}))
     assert res.ok and res.result["applied"] and client.settings.window_bytes == 65536
-    assert not client._command(p.Command("c-2", "format_disk")).ok
+    assert not client.on_command(p.Command("c-2", "format_disk")).ok
     with pytest.raises(Exception, match="unknown command kind"):
         commands.validate("format_disk", {})
 
@@ -375,7 +375,7 @@ def test_tampered_cloud_copy_is_a_reported_conflict(receiver, clients, car_dir, 
 
 def test_segments_left_out_of_hello_resume_by_cumulative_ack(receiver, clients, car_dir,
                                                              cloud_dir, monkeypatch):
-    from gateway.uplink import client as client_mod
+    from gateway.uplink import session as session_mod
 
     log = FakeLog(car_dir)
     first = clients.start(receiver.port, car_dir, log)
@@ -384,7 +384,7 @@ def test_segments_left_out_of_hello_resume_by_cumulative_ack(receiver, clients, 
     cloud = cloud_dir / VEHICLE / seg.parent.name / seg.name
     assert wait_for(lambda: cloud.exists() and cloud.stat().st_size == 50_000, 10)
     first.stop()
-    monkeypatch.setattr(client_mod, "MAX_OFFERS", 0)  # a HELLO that lists nothing
+    monkeypatch.setattr(session_mod, "MAX_OFFERS", 0)  # a HELLO that lists nothing
     log.grow(seg, 10_000)
     log.seal(seg)
     second = clients.start(receiver.port, car_dir, log)

@@ -103,3 +103,50 @@ def _lag_s(segments: list[Path], late: tuple[str, str], ref: tuple[str, str]) ->
     errors = [np.mean((np.interp(b[keep, 0] + s, a[:, 0], a[:, 1]) - b[keep, 1]) ** 2)
               for s in shifts]
     return float(shifts[int(np.argmin(errors))])
+
+
+def _children(pid: int) -> list[int]:
+    """The live child processes of ``pid`` (from /proc)."""
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid and fields[0] != "Z":
+            out.append(int(stat.parent.name))
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+@pytest.mark.parametrize("how", ["SIGTERM", "SIGKILL"])
+def test_the_demo_children_end_with_it(procs: Procs, tmp_path: Path, how: str) -> None:
+    """Emulator and receiver run in their own process groups; they end however the demo
+    ends: an orderly SIGTERM, or a SIGKILL that leaves it no time to clean up."""
+    import signal
+    import time
+
+    demo = procs.start("demo", "--duration", "600", "--speedup", "1", "--data",
+                       str(tmp_path / "d"))
+    assert demo.stdout is not None
+    deadline = time.monotonic() + 60
+    kids: list[int] = []
+    while time.monotonic() < deadline and len(kids) < 2:
+        kids = _children(demo.pid)
+        time.sleep(0.1)
+    assert len(kids) == 2, "the demo should start an emulator and a receiver"
+    for kid in kids:  # each leads a process group of its own
+        assert Path(f"/proc/{kid}/stat").read_text().rsplit(")", 1)[1].split()[2] == str(kid)
+    demo.send_signal(getattr(signal, how))
+    demo.wait(60)
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline and any(_alive(k) for k in kids):
+        time.sleep(0.1)
+    assert not any(_alive(k) for k in kids)

@@ -7,13 +7,29 @@ import time
 
 from gateway.core.bus import Bus
 from gateway.core.record import Record
+from tests.polling import wait_for
+
+
+class FakeSeconds:
+    """A monotonic clock that moves only when told to (thread-safe enough for floats)."""
+
+    def __init__(self) -> None:
+        self.now = 0.0
+
+    def __call__(self) -> float:
+        return self.now
+
+    def advance(self, seconds: float) -> None:
+        self.now += seconds
 
 
 class ListSink:
-    def __init__(self, name: str, delay_s: float = 0.0, gate: threading.Event | None = None):
+    def __init__(self, name: str, gate: threading.Event | None = None,
+                 clock: FakeSeconds | None = None, cost_s: float = 0.0):
         self.name = name
-        self.delay_s = delay_s
         self.gate = gate
+        self.clock, self.cost_s = clock, cost_s  # each record moves the fake clock this much
+        self.entered = threading.Event()  # set when handle() is first called
         self.got: list[Record] = []
         self.started = self.stopped = False
         self.ticks = 0
@@ -22,9 +38,11 @@ class ListSink:
         self.started = True
 
     def handle(self, record: Record) -> None:
+        self.entered.set()
         if self.gate is not None:
             self.gate.wait()
-        time.sleep(self.delay_s)
+        if self.clock is not None:
+            self.clock.advance(self.cost_s)
         self.got.append(record)
 
     def tick(self) -> None:
@@ -90,29 +108,35 @@ def test_failing_sink_is_counted_not_fatal():
 
 
 def test_tick_runs_without_records():
-    bus = Bus(tick_s=0.01)
+    clock = FakeSeconds()
+    bus = Bus(tick_s=0.01, monotonic=clock)
     s = ListSink("s")
     bus.add_sink(s)
     bus.start()
-    time.sleep(0.1)
+    for n in range(1, 4):
+        clock.advance(0.01)
+        bus.wake()
+        assert wait_for(lambda n=n: s.ticks >= n, 5)
     bus.stop()
     assert s.ticks >= 3
 
 
 def test_tick_runs_under_constant_load():
-    bus = Bus(tick_s=0.02)
-    s = ListSink("s", delay_s=0.001)
+    clock = FakeSeconds()
+    bus = Bus(tick_s=0.02, monotonic=clock)
+    gate = threading.Event()
+    s = ListSink("s", gate=gate, clock=clock, cost_s=0.001)  # each record takes 1 ms
     bus.add_sink(s)
     bus.start()
-    end = time.monotonic() + 0.3
-    i = 0
-    while time.monotonic() < end:  # the queue never empties
+    bus.publish(_rec(0))
+    assert s.entered.wait(5)
+    for i in range(1, 1001):  # queued behind the first: the queue never empties
         bus.publish(_rec(i))
-        i += 1
-        time.sleep(0.0002)
-    ticks = s.ticks
+    gate.set()
+    assert wait_for(lambda: len(s.got) == 1001, 10)
+    ticks = s.ticks  # 1 s of handling at 1 ms per record: a tick every 20 ms
     bus.stop()
-    assert ticks >= 5
+    assert 45 <= ticks <= 51
 
 
 class BatchSink(ListSink):
@@ -172,13 +196,12 @@ def test_a_lingering_sink_is_woken_early_before_its_queue_fills():
     bus.add_sink(s)
     bus.start()
     bus.publish(_rec(-1))
-    time.sleep(0.05)  # first batch handled: the linger starts
+    assert wait_for(lambda: len(s.got) == 1)  # first batch handled: the linger starts
     for i in range(60):
         bus.publish(_rec(i))
-    time.sleep(0.2)
-    handled = len(s.got)
+    # the half-full queue wakes the thread long before its 10 s linger ends
+    assert wait_for(lambda: len(s.got) >= 51, 5)
     bus.stop()
-    assert handled >= 51  # the half-full queue woke the thread
     assert bus.stats()["s"]["dropped"] == 0 and len(s.got) == 61
 
 
@@ -189,7 +212,7 @@ def test_bound_covers_the_batch_in_hand_and_publish_many_drops_the_excess():
     bus.add_sink(slow)
     bus.start()
     bus.publish(_rec(0))
-    time.sleep(0.05)  # the thread holds record 0, blocked in handle
+    assert slow.entered.wait(5)  # the thread holds record 0, blocked in handle
     bus.publish_many([_rec(i) for i in range(1, 21)])
     stats = bus.stats()["slow"]
     assert stats["dropped"] == 11 and stats["queued"] == 10
