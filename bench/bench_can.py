@@ -39,7 +39,7 @@ import can
 from drivers import lawicel
 from drivers.can_dbc import IdMap, MotorDecoder, SignalMap
 from drivers.can_frame import CanFrame, to_message
-from drivers.motor_can import CanSettings, MotorCanDriver
+from drivers.motor_can import CanConfig, MotorCanDriver
 from firmware_mocks.trajectory import TrackTrajectory
 from firmware_mocks.wavesculptor22 import Ws22Device
 from gateway.core.bus import Bus
@@ -165,7 +165,7 @@ def bench_live(frames: list[CanFrame], seconds: float, tmp: Path, *,
     sink = McapSink(tmp, "bench", "live", clock=clock, flush_interval_s=1.0)
     bus.add_sink(sink)
     bus.start()
-    driver = MotorCanDriver(CanSettings(interface="virtual", channel=channel,
+    driver = MotorCanDriver(CanConfig(interface="virtual", channel=channel,
                                         rx_linger_s=rx_linger_s), bus.publish, clock)
     driver.start()
     sender = can.Bus(interface="virtual", channel=channel)
@@ -263,12 +263,9 @@ def bench_live_slcan(frames: list[CanFrame], seconds: float, tmp: Path, *,
     sink = McapSink(tmp, "bench", "live-slcan", clock=clock, flush_interval_s=1.0)
     bus.add_sink(sink)
     bus.start()
-    options: dict[str, object] = {"sleep_after_open": 0.0, "tty_baudrate": 115200,
-                                  "adapter_timestamps": adapter_timestamps}
-    if rx_batch_s is not None:
-        options["rx_batch_s"] = rx_batch_s
-    settings = CanSettings(interface="slcan", channel=os.ttyname(slave), bitrate=500_000,
-                           bus_options=options)
+    settings = CanConfig(interface="slcan", channel=os.ttyname(slave), bitrate=500_000,
+                         sleep_after_open_s=0.0, tty_baudrate=115200,
+                         adapter_timestamps=adapter_timestamps, rx_batch_s=rx_batch_s)
     driver = MotorCanDriver(settings, bus.publish, clock)
     driver.start()
     try:

@@ -32,7 +32,8 @@ from drivers.daq.api import (
     limits_arrays,
     volts_from_counts,
 )
-from drivers.daq.driver import DaqDriver, DaqSettings
+from drivers.daq.config import DaqConfig
+from drivers.daq.driver import DaqDriver
 from drivers.daq.sensors import reference_channels
 from drivers.daq.stream_protocol import DataBlock, StreamDecoder
 from firmware_mocks.faults import FaultSchedule
@@ -111,7 +112,7 @@ def offline(rate_hz: float, seconds: float, *, encode_json: bool) -> tuple[float
         if encode_json:
             dumps_data(rec.data)
 
-    drv = DaqDriver(DaqSettings(rate_hz=rate_hz, stall_s=1e9), reference_channels(), publish,
+    drv = DaqDriver(DaqConfig(rate_hz=rate_hz, stall_s=1e9), reference_channels(), publish,
                     clock, backend=ReplayBackend(data, rate_hz))
     drv.connect()
     c0 = time.process_time()
@@ -126,7 +127,7 @@ def offline(rate_hz: float, seconds: float, *, encode_json: bool) -> tuple[float
 def peak_memory(rate_hz: float, seconds: float) -> float:
     """Peak traced MiB while processing (the driver holds no history: it should be flat)."""
     data = board_bytes(rate_hz, seconds)
-    drv = DaqDriver(DaqSettings(rate_hz=rate_hz, stall_s=1e9), reference_channels(),
+    drv = DaqDriver(DaqConfig(rate_hz=rate_hz, stall_s=1e9), reference_channels(),
                     lambda r: None, Clock(), backend=ReplayBackend(data, rate_hz))
     drv.connect()
     tracemalloc.start()
@@ -151,8 +152,8 @@ def live(rate_hz: float, seconds: float) -> dict:
             if rec.topic == "/daq/volts":
                 scans[0] += len(rec.data["volts"])
 
-        drv = DaqDriver(DaqSettings(options=BackendOptions(port=str(Path(tmp) / "daq")),
-                                    rate_hz=rate_hz), reference_channels(), publish, clock)
+        drv = DaqDriver(DaqConfig(port=str(Path(tmp) / "daq"), rate_hz=rate_hz),
+                        reference_channels(), publish, clock)
         c0 = time.process_time()
         drv.start()
         time.sleep(seconds)

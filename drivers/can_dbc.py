@@ -19,7 +19,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import cantools
 from cantools.database.can import Database, Message
@@ -431,8 +431,8 @@ class MotorDecoder:
             return out
         try:
             fast = entry.fast
-            values = fast(frame.data) if fast is not None else entry.message.decode(
-                frame.data, decode_choices=False)
+            values = fast(frame.data) if fast is not None else cast(
+                SignalValues, entry.message.decode(frame.data, decode_choices=False))
         except Exception:  # a DBC quirk (e.g. a bad multiplexer value) must not stop us
             c.errors["undecodable"] += 1
             return out
@@ -465,10 +465,11 @@ class MotorDecoder:
     def state_record(self) -> dict[str, Any]:
         """The current ``/motor/state`` data (None for fields not seen yet or unmapped)."""
         st = dict(self.state)
-        if self._sign and st.get("bus_current_a") is not None:
-            st["bus_current_a"] = -abs(st["bus_current_a"])  # type: ignore[arg-type]
+        current, rpm = st.get("bus_current_a"), st.get("speed_rpm")
+        if self._sign and current is not None:
+            st["bus_current_a"] = -abs(current)
         smap = self.signal_map
         if smap is not None and smap.wheel_radius_m > 0 and "speed_m_s" not in smap.fields \
-                and st.get("speed_rpm") is not None:
-            st["speed_m_s"] = st["speed_rpm"] * 2 * math.pi * smap.wheel_radius_m / 60
+                and rpm is not None:
+            st["speed_m_s"] = rpm * 2 * math.pi * smap.wheel_radius_m / 60
         return st

@@ -13,6 +13,8 @@ from dataclasses import dataclass, field
 
 import can
 
+from gateway.core.slots import slot_setter
+
 MAX_STD_ID = 0x7FF
 MAX_EXT_ID = 0x1FFF_FFFF
 MAX_DLC = 8
@@ -79,12 +81,12 @@ class CanFrame:
         return self.arbitration_id | (1 << 29) if self.extended else self.arbitration_id
 
 
-_SET_ID = CanFrame.arbitration_id.__set__  # type: ignore[attr-defined]
-_SET_DATA = CanFrame.data.__set__  # type: ignore[attr-defined]
-_SET_EXTENDED = CanFrame.extended.__set__  # type: ignore[attr-defined]
-_SET_REMOTE = CanFrame.remote.__set__  # type: ignore[attr-defined]
-_SET_ERROR = CanFrame.error.__set__  # type: ignore[attr-defined]
-_SET_DLC = CanFrame.dlc.__set__  # type: ignore[attr-defined]
+_SET_ID = slot_setter(CanFrame, "arbitration_id")
+_SET_DATA = slot_setter(CanFrame, "data")
+_SET_EXTENDED = slot_setter(CanFrame, "extended")
+_SET_REMOTE = slot_setter(CanFrame, "remote")
+_SET_ERROR = slot_setter(CanFrame, "error")
+_SET_DLC = slot_setter(CanFrame, "dlc")
 
 
 class FrameMessage(can.Message):
@@ -93,9 +95,10 @@ class FrameMessage(can.Message):
     reader makes these; nobody may change one afterwards). Copies are plain messages."""
 
     __slots__ = ("frame",)
+    frame: CanFrame
 
 
-def frame_message(frame: CanFrame, *, timestamp: float = 0.0, channel: object = None
+def frame_message(frame: CanFrame, *, timestamp: float = 0.0, channel: str | int | None = None
                   ) -> FrameMessage:
     """:func:`to_message` that keeps ``frame`` on the message (see :class:`FrameMessage`)."""
     msg = FrameMessage(arbitration_id=frame.arbitration_id, is_extended_id=frame.extended,
@@ -119,7 +122,7 @@ def from_message(msg: can.Message) -> CanFrame:
                     dlc)
 
 
-def to_message(frame: CanFrame, *, timestamp: float = 0.0, channel: object = None
+def to_message(frame: CanFrame, *, timestamp: float = 0.0, channel: str | int | None = None
                ) -> can.Message:
     """The python-can message for ``frame`` (``is_extended_id`` set explicitly: §5)."""
     return can.Message(arbitration_id=frame.arbitration_id, is_extended_id=frame.extended,

@@ -19,6 +19,7 @@ from typing import Any
 
 from drivers.can_frame import MAX_DLC, CanFrame
 from gateway.core.errors import ProtocolError
+from gateway.core.slots import slot_setter
 
 CR = b"\r"
 BEL = b"\a"
@@ -171,8 +172,8 @@ class FrameEvent:
         _SET_EVENT_STAMP(self, timestamp_ms)
 
 
-_SET_EVENT_FRAME = FrameEvent.frame.__set__  # type: ignore[attr-defined]
-_SET_EVENT_STAMP = FrameEvent.timestamp_ms.__set__  # type: ignore[attr-defined]
+_SET_EVENT_FRAME = slot_setter(FrameEvent, "frame")
+_SET_EVENT_STAMP = slot_setter(FrameEvent, "timestamp_ms")
 
 
 @dataclass(frozen=True, slots=True)

@@ -20,7 +20,6 @@ import math
 import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field
 from pathlib import Path
 from types import MappingProxyType
 from typing import Any
@@ -29,8 +28,12 @@ import can
 from cantools.database.can import Database
 
 from drivers import lawicel
+from drivers.can_config import (
+    CanConfig,
+    CanDriveConfig,
+    CanPollConfig,
+)
 from drivers.can_dbc import (
-    MOTOR_STATE_FIELDS,
     PRESETS,
     WINDOW,
     WS22_DC_BASE,
@@ -55,9 +58,6 @@ log = logging.getLogger(__name__)
 Publish = Callable[[Record], None]
 PublishMany = Callable[[Sequence[Record]], None]
 #: The WS22 halts motor control this long after the last drive command (spec §1.6).
-DRIVE_TIMEOUT_S = 0.25
-MITSUBA_REQUEST_ID = 0x08F89540
-POLL_MODES = ("none", "rtr", "mitsuba")
 LINK_ERRORS = (can.CanError, OSError)
 #: Interfaces whose ``msg.timestamp`` is host wall-clock receive time (SocketCAN: the
 #: kernel's; virtual: the sender's; slcan: parse time), so a frame's age can be trusted.
@@ -79,128 +79,19 @@ RX_BATCH_MAX = 512  # frames handled per hand-off at most (a backlog goes in sli
 SUPERVISOR_MAX_WAIT_S = 0.25
 
 
-@dataclass(frozen=True, slots=True)
-class PollSettings:
-    """Polling of controllers that answer on request.
-
-    ``rtr``: an RTR on each of ``messages`` (DBC names; empty = every periodic message of
-    the controller's window) at ``rate_hz``. ``mitsuba``: the request frame ``request_id``
-    with bitmask ``request_mask`` at ``rate_hz``.
-    """
-
-    mode: str = "none"
-    rate_hz: float = 5.0
-    messages: tuple[str, ...] = ()
-    request_id: int = MITSUBA_REQUEST_ID
-    request_mask: int = 0x07
-
-
-@dataclass(frozen=True, slots=True)
-class DriveSettings:
-    """The optional drive-command sender (hardware-in-the-loop rigs; off by default).
-
-    While enabled, ``MotorDriveCommand`` and ``MotorPowerCommand`` go out every
-    ``period_s``. Setpoints given by :meth:`MotorCanDriver.set_drive` expire after
-    ``hold_s`` (0 = never); then nothing is sent and the controller coasts after 250 ms.
-    """
-
-    enabled: bool = False
-    period_s: float = 0.1
-    velocity_rpm: float = 0.0
-    current: float = 0.0
-    bus_current: float = 1.0
-    hold_s: float = 0.0
-
-
-@dataclass(frozen=True, slots=True)
-class CanSettings:
-    """Everything the driver needs; built by the gateway from ``[devices.can]``."""
-
-    interface: str = "virtual"
-    channel: str = "can0"
-    bitrate: int | None = 500_000
-    controller: str = "wavesculptor22"
-    dbc: str | None = None
-    base_address: int | None = None
-    dc_base_address: int | None = None
-    signals: Mapping[str, str] = field(default_factory=lambda: MappingProxyType({}))
-    wheel_radius_m: float = 0.0
-    poll: PollSettings = PollSettings()
-    drive: DriveSettings = DriveSettings()
-    status_poll_s: float = 1.0
-    stall_s: float = 2.0
-    bus_options: Mapping[str, Any] = field(default_factory=lambda: MappingProxyType({}))
-    #: After a frame that arrived while the reader was idle, the receive thread waits
-    #: this long so the next frames are handled as one batch (one thread wake-up per
-    #: period instead of per frame). None: :data:`DEFAULT_RX_LINGER_S` of the interface.
-    rx_linger_s: float | None = None
-    #: "burst": the driver's own receive thread, a burst per wake-up (the default: a
-    #: third of the CPU); "notifier": python-can's Notifier, a callback per frame.
-    receive: str = "burst"
-
-
-RECEIVE_MODES = ("burst", "notifier")
-
-
-def settings_from_config(c: Any) -> CanSettings:
-    """:class:`CanSettings` from a ``[devices.can]`` config object (read by attribute, so
-    drivers need not import the gateway's config module)."""
-    bus_options: dict[str, Any] = {}
-    if c.interface == "slcan":
-        bus_options = {"tty_baudrate": c.tty_baudrate, "sleep_after_open": c.sleep_after_open_s}
-        rx_batch_s = getattr(c, "rx_batch_s", None)  # not every config version has it
-        if rx_batch_s is not None:
-            bus_options["rx_batch_s"] = rx_batch_s
-        bus_options["adapter_timestamps"] = getattr(c, "adapter_timestamps", True)
-    signals = {f: getattr(c.signals, f) for f in (*MOTOR_STATE_FIELDS, "bus_current_sign",
-                                                  "trigger") if getattr(c.signals, f, "")}
-    return CanSettings(
-        interface=c.interface, channel=c.channel, bitrate=c.bitrate, controller=c.controller,
-        dbc=c.dbc or None, base_address=c.base_address, dc_base_address=c.dc_base_address,
-        signals=MappingProxyType(signals), wheel_radius_m=c.wheel_radius_m,
-        poll=PollSettings(mode=c.poll.mode, rate_hz=c.poll.rate_hz,
-                          messages=tuple(m.strip() for m in c.poll.messages.split(",")
-                                         if m.strip()),
-                          request_id=c.poll.request_id, request_mask=c.poll.request_mask),
-        drive=DriveSettings(enabled=c.drive.enabled, period_s=c.drive.period_s,
-                            velocity_rpm=c.drive.velocity_rpm, current=c.drive.current,
-                            bus_current=c.drive.bus_current),
-        status_poll_s=c.status_poll_s, stall_s=c.stall_s,
-        bus_options=MappingProxyType(bus_options),
-        rx_linger_s=getattr(c, "rx_linger_s", None),  # not every config version has it
-        receive=getattr(c, "receive", "burst"))
-
-
-def check_drive(drive: DriveSettings, prefix: str = "drive") -> None:
-    """Reject drive settings that would trip the 250 ms watchdog or exceed 0..1."""
-    if not 0 < drive.period_s <= DRIVE_TIMEOUT_S / 2:
-        raise ValueError(f"{prefix}.period_s = {drive.period_s}; must be in (0, "
-                         f"{DRIVE_TIMEOUT_S / 2}] so one lost frame does not trip the "
-                         f"controller's {DRIVE_TIMEOUT_S * 1000:.0f} ms timeout")
-    for key in ("current", "bus_current"):
-        value = getattr(drive, key)
-        if not 0.0 <= value <= 1.0:
-            raise ValueError(f"{prefix}.{key} = {value}; must be a fraction 0.0..1.0 "
-                             f"(never a percentage)")
-    if not math.isfinite(drive.velocity_rpm):
-        raise ValueError(f"{prefix}.velocity_rpm must be finite")
-    if drive.hold_s < 0:
-        raise ValueError(f"{prefix}.hold_s = {drive.hold_s}; must be >= 0")
-
-
 # -- sans-IO schedules -------------------------------------------------------------------
 
 
 class PollPlan:
     """The poll frames and when they are due (nothing is sent here)."""
 
-    def __init__(self, poll: PollSettings, db: Database, id_map: IdMap,
+    def __init__(self, poll: CanPollConfig, db: Database, id_map: IdMap,
                  window: int | None) -> None:
         self.period_ns = int(1e9 / poll.rate_hz) if poll.rate_hz > 0 else 0
         self.frames: tuple[CanFrame, ...] = ()
         self._next_ns: int | None = None
         if poll.mode == "rtr":
-            names = poll.messages or tuple(
+            names = poll.message_names or tuple(
                 m.name for m in db.messages
                 if m.cycle_time and not m.is_extended_frame
                 and (window is None or window <= m.frame_id < window + WINDOW))
@@ -236,7 +127,7 @@ class PollPlan:
 class DriveCommander:
     """Drive and power command frames at a fixed period while a setpoint is valid."""
 
-    def __init__(self, drive: DriveSettings, db: Database, id_map: IdMap) -> None:
+    def __init__(self, drive: CanDriveConfig, db: Database, id_map: IdMap) -> None:
         self.settings = drive
         self.period_ns = int(drive.period_s * 1e9)
         try:
@@ -360,17 +251,17 @@ class BusStateTracker:
 # -- the driver --------------------------------------------------------------------------
 
 
-def load_database(settings: CanSettings) -> tuple[Database, bool]:
+def load_database(settings: CanConfig) -> tuple[Database, bool]:
     """The DBC to use and whether it is the built-in one."""
     if settings.dbc:
         return load_dbc(settings.dbc), False
     return load_dbc(builtin_dbc_path(settings.controller)), True
 
 
-def open_bus(settings: CanSettings, on_status: Callable[[int], None] | None = None,
+def open_bus(settings: CanConfig, on_status: Callable[[int], None] | None = None,
              on_nak: Callable[[], None] | None = None) -> can.BusABC:
     """Open the configured python-can interface (slcan through :class:`SlcanBus`)."""
-    kwargs: dict[str, Any] = dict(settings.bus_options)
+    kwargs: dict[str, Any] = settings.bus_options()
     if settings.bitrate is not None:
         kwargs["bitrate"] = settings.bitrate
     if settings.interface == "slcan":
@@ -386,7 +277,7 @@ def batch_publisher(publish: Publish) -> PublishMany:
     record), else a loop over ``publish``."""
     many = getattr(getattr(publish, "__self__", None), "publish_many", None)
     if callable(many) and getattr(publish, "__name__", "") == "publish":
-        return many  # type: ignore[no-any-return]
+        return many
 
     def publish_each(records: Sequence[Record]) -> None:
         for record in records:
@@ -395,7 +286,7 @@ def batch_publisher(publish: Publish) -> PublishMany:
     return publish_each
 
 
-BusFactory = Callable[[CanSettings, Callable[[int], None], Callable[[], None]], can.BusABC]
+BusFactory = Callable[[CanConfig, Callable[[int], None], Callable[[], None]], can.BusABC]
 
 
 class _Listener(can.Listener):
@@ -423,7 +314,13 @@ class _Listener(can.Listener):
 class MotorCanDriver:
     """A motor controller on CAN; survives adapter unplug/replug without a restart."""
 
-    def __init__(self, settings: CanSettings, publish: Publish, clock: Clock, *,
+    @classmethod
+    def from_config(cls, settings: CanConfig, publish: Publish, clock: Clock, *,
+                    source: str = "") -> MotorCanDriver:
+        """The driver of a ``[devices.can]`` table."""
+        return cls(settings, publish, clock)
+
+    def __init__(self, settings: CanConfig, publish: Publish, clock: Clock, *,
                  name: str = "can", bus_factory: BusFactory = open_bus,
                  backoff: Backoff | None = None, database: Database | None = None) -> None:
         self.name = name
@@ -435,7 +332,7 @@ class MotorCanDriver:
         if database is None:
             database, builtin = load_database(settings)
         else:
-            builtin = settings.dbc is None
+            builtin = not settings.dbc
         self.db = database
         base = settings.base_address
         if builtin and settings.controller == "wavesculptor22" and base is None:
@@ -443,7 +340,7 @@ class MotorCanDriver:
         self.id_map = id_map_for(settings.controller, database, builtin=builtin,
                                  base_address=base, dc_base_address=settings.dc_base_address)
         try:
-            smap = SignalMap.build(settings.controller, database, settings.signals,
+            smap = SignalMap.build(settings.controller, database, settings.signals.overrides(),
                                    wheel_radius_m=settings.wheel_radius_m)
         except ValueError as exc:
             raise ConfigError(str(exc)) from None
@@ -454,22 +351,14 @@ class MotorCanDriver:
             dbc_base(database) if base is not None else None)
         self.polls = PollPlan(settings.poll, database, self.id_map, window)
         self.commander: DriveCommander | None = None
+        settings.check("can")
         if settings.drive.enabled:
-            try:
-                check_drive(settings.drive)
-            except ValueError as exc:
-                raise ConfigError(str(exc)) from None
             self.commander = DriveCommander(settings.drive, database, self.id_map)
         self.states = BusStateTracker(self.counters)
         linger = settings.rx_linger_s
         if linger is None:
             linger = DEFAULT_RX_LINGER_S.get(settings.interface, 0.0)
-        if not 0.0 <= linger <= 0.1:
-            raise ConfigError(f"rx_linger_s = {linger!r}; must be 0 (off) .. 0.1 s")
         self.rx_linger_s = linger
-        if settings.receive not in RECEIVE_MODES:
-            raise ConfigError(f"receive = {settings.receive!r}; allowed: "
-                              f"{', '.join(RECEIVE_MODES)}")
         self._host_stamped = settings.interface in HOST_TIMESTAMPED
         self.bus: can.BusABC | None = None
         self._rx_thread: threading.Thread | None = None
@@ -579,8 +468,8 @@ class MotorCanDriver:
                     return
                 continue
             fresh = bool(batch) and self._on_frames(batch)
-            exc, self._rx_error = self._rx_error, None
-            if exc is not None and not self._on_bus_error(exc):
+            rx_error, self._rx_error = self._rx_error, None
+            if rx_error is not None and not self._on_bus_error(rx_error):
                 return
             if fresh and self.rx_linger_s:
                 # A fresh burst: the reader had been waiting, so the queue is empty. Let

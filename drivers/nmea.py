@@ -24,6 +24,7 @@ import pynmea2
 
 from drivers.serial_link import Publish, SerialDriver
 from gateway.core.clock import Clock
+from gateway.core.errors import ConfigError
 from gateway.core.record import Record
 
 log = logging.getLogger(__name__)
@@ -263,7 +264,8 @@ class NmeaCodec:
         self.talkers[talker] += 1
         return NmeaFrame(msg, line, kind, talker, has_checksum, arrival_ns)
 
-    def _reject(self, line: str, kind: str, why: object) -> None:
+    def _reject(self, line: str, kind: str, why: object) -> NmeaFrame | None:
+        """Count a line that is no frame; None, for ``return self._reject(...)``."""
         self.errors[kind] += 1
         # ASCII decoding with 'replace' maps each byte to one character.
         self._rejected_bytes += len(line)
@@ -789,6 +791,24 @@ def format_date(utc_ns_value: int) -> str:
     return f"{utc_date(utc_ns_value):%d%m%y}"
 
 
+@dataclass(frozen=True, slots=True)
+class NmeaConfig:
+    """A GPS receiver streaming NMEA 0183 on its own serial port."""
+
+    enabled: bool = True
+    port: str = "/dev/ttyUSB1"
+    baud: int = 38400  # 5 Hz with all seven sentences needs > 9600 baud
+    strict_checksum: bool = True
+    rate_hz: float = 5.0
+    raw: bool = False  # also log the raw bytes on /raw/nmea for re-decoding
+
+    def check(self, where: str = "devices.nmea", source: str = "") -> None:
+        """A rate the receiver can be held to."""
+        at = f"{source}: {where}" if source else where
+        if not self.rate_hz > 0:
+            raise ConfigError(f"{at}.rate_hz = {self.rate_hz}; must be > 0")
+
+
 # ---------------------------------------------------------------------------------------
 # Driver
 # ---------------------------------------------------------------------------------------
@@ -821,6 +841,21 @@ class NmeaDriver(SerialDriver):
         self.decoder = NmeaDecoder(strict=strict, uere_m=uere_m,
                                    on_time_reference=self._time_reference)
         self._errors_seen: Counter[str] = Counter()
+
+    @classmethod
+    def from_config(cls, cfg: NmeaConfig, publish: Publish, clock: Clock, *,
+                    source: str = "") -> NmeaDriver:
+        """The driver of a ``[devices.nmea]`` table; its RMC times discipline ``clock``
+        (GPS UTC sets the gateway axis when the host booted with a wrong date)."""
+        def time_reference(utc_ns: int, arrival_ns: int | None) -> None:
+            if arrival_ns is None:
+                return
+            step = clock.discipline(utc_ns, clock.from_utc_ns(arrival_ns), "nmea")
+            if step:
+                log.warning("gateway clock stepped by %.3f s to GPS time", step / 1e9)
+
+        return cls(cfg.port, cfg.baud, publish, clock, strict=cfg.strict_checksum,
+                   time_reference=time_reference, raw=cfg.raw)
 
     def on_open(self) -> None:
         """A fresh link: whatever was half-received belongs to the old one."""

@@ -24,7 +24,7 @@ log = logging.getLogger(__name__)
 Publish = Callable[[Record], None]
 SerialFactory = Callable[..., serial.SerialBase]
 
-LINK_ERRORS = (serial.SerialException, OSError, ValueError)
+LINK_ERRORS: tuple[type[BaseException], ...] = (serial.SerialException, OSError, ValueError)
 
 
 def open_serial(port: str, baud: int, timeout_s: float) -> serial.SerialBase:
@@ -139,7 +139,7 @@ class SerialDriver:
 
     def _close_link(self) -> None:
         if self.link is not None:
-            with contextlib.suppress(LINK_ERRORS):
+            with contextlib.suppress(*LINK_ERRORS):
                 self.link.close()
             self.link = None
 

@@ -26,7 +26,7 @@ import select
 import time
 from collections import deque
 from collections.abc import Callable
-from typing import Any
+from typing import Any, cast
 
 import can
 import serial
@@ -178,11 +178,13 @@ class SlcanBus(slcanBus):
                     pending.append((event.frame, wall_s))
                 else:  # the adapter's receive time, on the host's wall clock
                     pending.append((event.frame, wall_s + host_time(stamp, mono_s) - mono_s))
-            elif event.kind == "status":
-                self.last_status = event.status_flags
+                continue
+            reply = cast(lawicel.Reply, event)  # (type() is: the per-frame test is cheap)
+            if reply.kind == "status":
+                self.last_status = reply.status_flags
                 if self.on_status is not None:
-                    self.on_status(event.status_flags)
-            elif event.kind == "error":
+                    self.on_status(reply.status_flags)
+            elif reply.kind == "error":
                 self.naks += 1
                 if self.on_nak is not None:
                     self.on_nak()

@@ -15,12 +15,14 @@ import struct
 from collections import Counter
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal
 
 from drivers.frame_buffer import FrameBuffer
 from drivers.serial_link import LINK_ERRORS, SerialDriver
 from gateway.core.clock import Clock
+from gateway.core.errors import ConfigError
 from gateway.core.record import Record
+from gateway.core.tables import check_choices
 
 log = logging.getLogger(__name__)
 
@@ -509,6 +511,8 @@ class CycleAssembler:
         """True while a group is open."""
         return bool(self._frames)
 
+SpeedUnit = Literal["km/h", "m/s"]
+
 
 @dataclass(frozen=True, slots=True)
 class RecordOptions:
@@ -630,6 +634,41 @@ def decode_capture(data: bytes, options: RecordOptions = RecordOptions()) -> tup
 
 
 @dataclass(frozen=True, slots=True)
+class Wtgahrs1Config:
+    """The WitMotion WTGAHRS1 GPS/IMU on a serial port.
+
+    ``rsw``/``rate_hz`` describe the expected output; with ``configure`` they are written
+    to the device (unlock, set, save, read back) at every connect.
+    """
+
+    enabled: bool = True
+    port: str = "/dev/ttyUSB0"
+    baud: int = 115200
+    probe: bool = True
+    configure: bool = False
+    rsw: int = 0x07DE
+    rate_hz: float = 10.0
+    set_baud: int | None = None
+    ground_speed_unit: SpeedUnit = "km/h"
+    uere_m: float = 2.5
+    raw: bool = False  # also log the raw bytes on /raw/wtgahrs1 for re-decoding
+
+    def check(self, where: str = "devices.wtgahrs1", source: str = "") -> None:
+        """Bauds and rates the device has codes for; RSW within its 11 bits."""
+        at = f"{source}: {where}" if source else where
+        check_choices(self, at)
+        for key, baud in (("baud", self.baud), ("set_baud", self.set_baud)):
+            if baud is not None and baud not in BAUD_CODES:
+                raise ConfigError(f"{at}.{key} = {baud}; allowed: "
+                                  f"{', '.join(map(str, BAUD_CODES))}")
+        if self.rate_hz not in RATE_CODES:
+            raise ConfigError(f"{at}.rate_hz = {self.rate_hz:g}; allowed: "
+                              f"{', '.join(f'{r:g}' for r in RATE_CODES)}")
+        if not 0 <= self.rsw <= 0x07FF:
+            raise ConfigError(f"{at}.rsw = {self.rsw:#x}; allowed: 0x0000..0x07FF")
+
+
+@dataclass(frozen=True, slots=True)
 class Wtgahrs1Settings:
     """What the driver should make the device do; None leaves a setting as found."""
 
@@ -671,6 +710,19 @@ class Wtgahrs1Driver(SerialDriver):
         self._last_valid_ns: int | None = None
         self._noise_bytes = 0
         self._in_setup = False
+
+    @classmethod
+    def from_config(cls, cfg: Wtgahrs1Config, publish: Callable[[Record], None],
+                    clock: Clock, *, source: str = "") -> Wtgahrs1Driver:
+        """The driver of a ``[devices.wtgahrs1]`` table; with ``configure`` it writes
+        ``rsw``/``rate_hz`` to the device at every connect."""
+        setup = Wtgahrs1Settings(rsw=cfg.rsw if cfg.configure else None,
+                                 rate_hz=cfg.rate_hz if cfg.configure else None,
+                                 baud=cfg.set_baud, probe=cfg.probe)
+        return cls(cfg.port, cfg.baud, publish, clock, settings=setup,
+                   options=RecordOptions(ground_speed_unit=cfg.ground_speed_unit,
+                                         uere_m=cfg.uere_m),
+                   expected_rate_hz=cfg.rate_hz, raw=cfg.raw)
 
     # hooks
     def on_open(self) -> None:

@@ -17,8 +17,9 @@ import dataclasses
 import logging
 import threading
 from collections.abc import Callable
-from dataclasses import dataclass, field
 from typing import Any
+
+import numpy as np
 
 from drivers.counters import DeviceCounters
 from drivers.daq import create_backend
@@ -31,6 +32,7 @@ from drivers.daq.api import (
     DeviceInfo,
     ScanConfig,
 )
+from drivers.daq.config import DaqConfig
 from drivers.daq.records import RecordBuilder
 from drivers.daq.sensors import ChannelMap, assumptions
 from drivers.daq.timing import BlockTimes, ScanTimeline
@@ -45,26 +47,10 @@ Publish = Callable[[Record], None]
 MAX_EVENTS = 16
 
 
-@dataclass(frozen=True, slots=True)
-class DaqSettings:
-    """How the driver runs its backend; from ``[devices.daq]``."""
-
-    backend: str = "stream"
-    options: BackendOptions = field(default_factory=BackendOptions)
-    rate_hz: float = 200.0
-    block_scans: int = 0
-    publish_hz: float = 10.0
-    restart_on_gap: bool = True
-    stall_s: float = 1.0
-    max_slew: float = 2e-3
-    read_timeout_s: float = 0.05
-    publish_volts: bool = True
-
-
 class DaqDriver:
     """The DAQ device's thread; :meth:`poll_once` is one step (tests call it directly)."""
 
-    def __init__(self, settings: DaqSettings, channels: ChannelMap, publish: Publish,
+    def __init__(self, settings: DaqConfig, channels: ChannelMap, publish: Publish,
                  clock: Clock, *, name: str = "daq", backend: DaqBackend | None = None,
                  backoff: Backoff | None = None) -> None:
         self.name = name
@@ -73,7 +59,12 @@ class DaqDriver:
         self.publish = publish
         self.clock = clock
         self.counters = DeviceCounters(name)
-        self.backend = backend or create_backend(settings.backend, settings.options)
+        options = BackendOptions(port=settings.port, device=settings.device,
+                                 reply_timeout_s=settings.reply_timeout_s,
+                                 read_timeout_s=settings.read_timeout_s,
+                                 monotonic_ns=clock.monotonic_ns,
+                                 on_raw=self._publish_raw if settings.raw else None)
+        self.backend = backend or create_backend(settings.backend, options)
         self.timeline = ScanTimeline(settings.rate_hz, max_slew=settings.max_slew)
         self.builder = RecordBuilder(channels, publish_hz=settings.publish_hz,
                                      rate_hz=settings.rate_hz)
@@ -96,6 +87,18 @@ class DaqDriver:
         self._device: DeviceInfo | None = None
         self.counters.extra.update({"backend": settings.backend, "segment": 0, "events": [],
                                     "assumptions": assumptions(channels.channels)})
+
+    @classmethod
+    def from_config(cls, settings: DaqConfig, publish: Publish, clock: Clock, *,
+                    source: str = "<built-in reference car>") -> DaqDriver:
+        """The driver of a ``[devices.daq]`` table (its channel map read from it)."""
+        return cls(settings, settings.channel_map(source), publish, clock)
+
+    def _publish_raw(self, data: bytes) -> None:
+        """Every byte as read, for `sungate log raw --device daq` + `sungate decode daq`."""
+        t_ns = self.clock.now_ns()
+        self.publish(Record("/raw/daq", t_ns, {"data_b64": base64.b64encode(data).decode(
+            "ascii"), "length": len(data)}, t_ns))
 
     # -- life cycle ----------------------------------------------------------------------
 
@@ -130,7 +133,7 @@ class DaqDriver:
         snap["errors_by_kind"] = errors
         snap["errors"] = sum(errors.values())
         snap["skipped_bytes"] = snap["skipped_bytes"] + extra.get("skipped_bytes", 0)
-        snap["port"] = self.settings.options.port or self.settings.options.device
+        snap["port"] = self.settings.port or self.settings.device
         snap["rate_hz"] = self._rate_hz
         snap["scans"] = self._scans
         snap["rate_error_ppm"] = round(self.timeline.rate_error_ppm(), 3)
@@ -275,7 +278,7 @@ class DaqDriver:
         values, bad = self.channels.convert(block.volts)
         if bad.any():
             counts = dict(c.extra.get("out_of_range_scans", {}))
-            for i in bad.any(axis=0).nonzero()[0]:
+            for i in np.flatnonzero(bad.any(axis=0)):
                 name = self.channels.channels[i].name
                 counts[name] = counts.get(name, 0) + int(bad[:, i].sum())
             c.extra["out_of_range_scans"] = counts
@@ -327,27 +330,6 @@ class DaqDriver:
         self.counters.disconnected(self.clock.now_ns())
 
 
-def driver_from_config(daq: Any, publish: Publish, clock: Clock, *,
-                       source: str = "<built-in reference car>") -> DaqDriver:
-    """A :class:`DaqDriver` for a ``[devices.daq]`` config (gateway.runtime.config.DaqConfig)."""
-    on_raw = None
-    if daq.raw:
-        def on_raw(data: bytes) -> None:
-            # Every byte as read, for `sungate log raw --device daq` + `sungate decode daq`.
-            t_ns = clock.now_ns()
-            publish(Record("/raw/daq", t_ns, {"data_b64": base64.b64encode(data).decode("ascii"),
-                                              "length": len(data)}, t_ns))
-
-    options = BackendOptions(port=daq.port, device=daq.device,
-                             reply_timeout_s=daq.reply_timeout_s,
-                             monotonic_ns=clock.monotonic_ns, on_raw=on_raw)
-    settings = DaqSettings(backend=daq.backend, options=options, rate_hz=daq.rate_hz,
-                           block_scans=daq.block_scans, publish_hz=daq.publish_hz,
-                           restart_on_gap=daq.restart_on_gap, stall_s=daq.stall_s,
-                           max_slew=daq.max_slew_ppm * 1e-6)
-    return DaqDriver(settings, daq.channel_map(source), publish, clock)
-
-
 def with_suppressed(fn: Callable[[], object]) -> None:
     """Call ``fn`` and log (not raise) a device error: used on the way down."""
     try:
@@ -356,4 +338,4 @@ def with_suppressed(fn: Callable[[], object]) -> None:
         log.debug("ignored on the way down: %s", exc)
 
 
-__all__ = ["BlockTimes", "DaqDriver", "DaqSettings", "driver_from_config"]
+__all__ = ["BlockTimes", "DaqDriver"]

@@ -70,7 +70,10 @@ def cvd_temperature(r_ohm: Array | float, r0: float = PT100_R0) -> Array:
 class Sensor(Protocol):
     """What every transfer function offers; values and volts are numpy arrays."""
 
-    kind: str
+    @property
+    def kind(self) -> str:
+        """The sensor kind's name in the car file."""
+        ...
 
     def forward(self, volts: Array, supply_v: Array | None = None) -> Array:
         """Engineering value of each voltage."""

@@ -155,7 +155,7 @@ class StreamBackend(DaqBackend):
     def close(self) -> None:
         """Close the port (the board keeps whatever state it has)."""
         if self.link is not None:
-            with contextlib.suppress(LINK_ERRORS):
+            with contextlib.suppress(*LINK_ERRORS):
                 self.link.close()
             self.link = None
         self._merge_decoder()

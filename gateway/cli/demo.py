@@ -31,9 +31,9 @@ from gateway.cli.overrides import port_overrides
 from gateway.cli.signals import stop_on_signals
 from gateway.core.clock import Clock
 from gateway.core.errors import SungateError
+from gateway.core.tables import ParamMap
 from gateway.mcaplog.reader import segment_info
 from gateway.runtime import config
-from gateway.runtime.config import ParamMap
 from gateway.runtime.gateway import Gateway
 
 log = logging.getLogger(__name__)

@@ -10,6 +10,8 @@ from typing import Any
 
 import orjson
 
+from gateway.core.slots import slot_setter
+
 
 @dataclass(frozen=True, slots=True, init=False)
 class Record:
@@ -47,10 +49,10 @@ class Record:
         return json.dumps(_finite(self.to_json_obj()), separators=(",", ":"))
 
 
-_SET_TOPIC = Record.topic.__set__  # type: ignore[attr-defined]
-_SET_T_NS = Record.t_ns.__set__  # type: ignore[attr-defined]
-_SET_DATA = Record.data.__set__  # type: ignore[attr-defined]
-_SET_RECV_NS = Record.recv_ns.__set__  # type: ignore[attr-defined]
+_SET_TOPIC = slot_setter(Record, "topic")
+_SET_T_NS = slot_setter(Record, "t_ns")
+_SET_DATA = slot_setter(Record, "data")
+_SET_RECV_NS = slot_setter(Record, "recv_ns")
 
 
 def _finite(value: Any) -> Any:

@@ -45,6 +45,7 @@ from mcap.stream_reader import StreamReader
 from mcap.summary import Summary
 
 from gateway.core.errors import LogError
+from gateway.core.slots import slot_setter
 
 log = logging.getLogger(__name__)
 
@@ -485,12 +486,12 @@ def _new_message(topic: str, log_time_ns: int, publish_time_ns: int, sequence: i
 
 
 _NEW_MESSAGE = object.__new__
-_SET_TOPIC = LogMessage.topic.__set__  # type: ignore[attr-defined]
-_SET_LOG_TIME = LogMessage.log_time_ns.__set__  # type: ignore[attr-defined]
-_SET_PUBLISH_TIME = LogMessage.publish_time_ns.__set__  # type: ignore[attr-defined]
-_SET_SEQUENCE = LogMessage.sequence.__set__  # type: ignore[attr-defined]
-_SET_SCHEMA_NAME = LogMessage.schema_name.__set__  # type: ignore[attr-defined]
-_SET_MESSAGE_DATA = LogMessage.data.__set__  # type: ignore[attr-defined]
+_SET_TOPIC = slot_setter(LogMessage, "topic")
+_SET_LOG_TIME = slot_setter(LogMessage, "log_time_ns")
+_SET_PUBLISH_TIME = slot_setter(LogMessage, "publish_time_ns")
+_SET_SEQUENCE = slot_setter(LogMessage, "sequence")
+_SET_SCHEMA_NAME = slot_setter(LogMessage, "schema_name")
+_SET_MESSAGE_DATA = slot_setter(LogMessage, "data")
 
 
 Select = Callable[[str, int, int], bool]

@@ -17,10 +17,11 @@ import json
 import logging
 import os
 import threading
+import typing
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, BinaryIO
+from typing import Any, BinaryIO, Literal
 
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import LIBRARY_IDENTIFIER, CompressionType
@@ -49,7 +50,10 @@ SEQUENCE_LIMIT = 2**32  # MCAP sequence is a u32; it wraps to 1, never to 0 (0 =
 CHUNK_SIZE = 1024 * 1024  # §9 rule 6: the flush timer, not the chunk size, bounds loss
 MAX_RETRY_BACKOFF_S = 60.0
 _U64_LIMIT = 2**64
-FSYNC_POLICIES = ("every_flush", "interval", "never")
+# What a car file may choose ([logging] fsync, compression); the config reads these types.
+FsyncPolicy = Literal["every_flush", "interval", "never"]
+Compression = Literal["zstd", "lz4", "none"]
+FSYNC_POLICIES: tuple[str, ...] = typing.get_args(FsyncPolicy)
 
 _COMPRESSION = {
     "zstd": CompressionType.ZSTD,

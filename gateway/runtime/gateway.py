@@ -7,6 +7,7 @@ health record, then the bus drains and the logger seals its open segment.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import threading
@@ -14,6 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
+from drivers import driver_class
 from gateway.core.bus import Bus
 from gateway.core.clock import Clock
 from gateway.core.record import Record
@@ -42,43 +44,14 @@ class Driver(Protocol):
 
 
 def build_drivers(cfg: CarConfig, publish: Any, clock: Clock) -> list[Driver]:
-    """One driver per enabled device of ``cfg``."""
-    drivers: list[Driver] = []
-    w = cfg.devices.wtgahrs1
-    if w.enabled:
-        from drivers.wtgahrs1 import RecordOptions, Wtgahrs1Driver, Wtgahrs1Settings
-
-        settings = Wtgahrs1Settings(
-            rsw=w.rsw if w.configure else None,
-            rate_hz=w.rate_hz if w.configure else None,
-            baud=w.set_baud, probe=w.probe)
-        drivers.append(Wtgahrs1Driver(
-            w.port, w.baud, publish, clock, settings=settings,
-            options=RecordOptions(ground_speed_unit=w.ground_speed_unit, uere_m=w.uere_m),
-            expected_rate_hz=w.rate_hz, raw=w.raw))
-    n = cfg.devices.nmea
-    if n.enabled:
-        from drivers.nmea import NmeaDriver
-
-        def time_reference(utc_ns: int, arrival_ns: int) -> None:
-            # GPS UTC sets the gateway axis when the host booted with a wrong date.
-            step = clock.discipline(utc_ns, clock.from_utc_ns(arrival_ns), "nmea")
-            if step:
-                log.warning("gateway clock stepped by %.3f s to GPS time", step / 1e9)
-
-        drivers.append(NmeaDriver(n.port, n.baud, publish, clock, strict=n.strict_checksum,
-                                  time_reference=time_reference, raw=n.raw))
-    c = cfg.devices.can
-    if c.enabled:
-        from drivers.motor_can import MotorCanDriver, settings_from_config
-
-        drivers.append(MotorCanDriver(settings_from_config(c), publish, clock))
-    d = cfg.devices.daq
-    if d.enabled:
-        from drivers.daq.driver import driver_from_config
-
-        drivers.append(driver_from_config(d, publish, clock, source=cfg.source))
-    return drivers
+    """One driver per enabled device of ``cfg``, by name from ``drivers.DRIVERS``."""
+    out: list[Driver] = []
+    for f in dataclasses.fields(cfg.devices):
+        settings = getattr(cfg.devices, f.name)
+        if settings.enabled:
+            out.append(driver_class(f.name).from_config(settings, publish, clock,
+                                                       source=cfg.source))
+    return out
 
 
 def _dbc_attachments(cfg: CarConfig) -> list[tuple[str, str, bytes]]:

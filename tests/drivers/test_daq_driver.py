@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from drivers.daq import BACKENDS, backend_class
-from drivers.daq.driver import DaqDriver, DaqSettings
+from drivers.daq.config import DaqConfig
+from drivers.daq.driver import DaqDriver
 from drivers.daq.emulated import EmulatedBackend
 from drivers.daq.sensors import reference_channels
 from gateway.core import topics
@@ -41,7 +42,7 @@ class Rig:
                                        sleep=lambda _s: None, source=_source(self.cmap))
         self.records = []
         self.events = 0
-        self.driver = DaqDriver(DaqSettings(backend="emulated", **settings), self.cmap,
+        self.driver = DaqDriver(DaqConfig(backend="emulated", **settings), self.cmap,
                                 self.records.append, self.clock, backend=self.backend,
                                 backoff=Backoff(initial_s=0.0, jitter=0.0))
         self.driver.health_event = self._event

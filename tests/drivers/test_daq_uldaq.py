@@ -9,13 +9,13 @@ import numpy as np
 import pytest
 
 from drivers.daq.api import (
-    BackendOptions,
     DaqDisconnected,
     DaqOverrun,
     ScanChannel,
     ScanConfig,
 )
-from drivers.daq.driver import DaqDriver, DaqSettings
+from drivers.daq.config import DaqConfig
+from drivers.daq.driver import DaqDriver
 from drivers.daq.sensors import ChannelMap, reference_channels
 from drivers.daq.uldaq_backend import UldaqBackend
 from gateway.core.backoff import Backoff
@@ -145,8 +145,8 @@ def test_the_driver_on_uldaq_restarts_after_an_overrun(lib):
     cmap: ChannelMap = reference_channels()
     records = []
     be = UldaqBackend(module=mod, sleep=lambda s: None)
-    drv = DaqDriver(DaqSettings(backend="uldaq", options=BackendOptions(device="USB-2408"),
-                                rate_hz=200.0), cmap, records.append, clock, backend=be,
+    drv = DaqDriver(DaqConfig(backend="uldaq", device="USB-2408", rate_hz=200.0), cmap,
+                    records.append, clock, backend=be,
                     backoff=Backoff(initial_s=0.0, jitter=0.0))
     assert drv.connect()
 

@@ -12,15 +12,9 @@ from collections import Counter
 import can
 import pytest
 
+from drivers.can_config import CanConfig, CanDriveConfig, CanPollConfig
 from drivers.can_frame import CanFrame
-from drivers.motor_can import (
-    CanSettings,
-    DriveSettings,
-    MotorCanDriver,
-    PollSettings,
-    check_drive,
-    open_bus,
-)
+from drivers.motor_can import MotorCanDriver, open_bus
 from firmware_mocks.faults import Fault, FaultSchedule
 from firmware_mocks.mitsuba import MitsubaEmulator
 from firmware_mocks.trajectory import TrackTrajectory
@@ -28,6 +22,7 @@ from firmware_mocks.wavesculptor22 import DriverControlsEmulator, Ws22Device, Ws
 from gateway.core.backoff import Backoff
 from gateway.core.clock import Clock
 from gateway.core.errors import ConfigError
+from gateway.core.tables import ParamMap
 from gateway.core.topics import lookup
 from gateway.runtime import config
 from gateway.runtime import gateway as runtime
@@ -75,7 +70,7 @@ def test_broadcasts_become_records_that_fit_the_catalogue(channel, stack):
     start(stack, Ws22Emulator(plant, clock, channel=channel),
           DriverControlsEmulator(plant, clock, channel=channel))
     sink = Sink()
-    driver = MotorCanDriver(CanSettings(interface="virtual", channel=channel), sink, clock)
+    driver = MotorCanDriver(CanConfig(interface="virtual", channel=channel), sink, clock)
     start(stack, driver)
     assert wait_for(lambda: sink.topics()["/motor/state"] >= 10, 10.0)
     for rec in list(sink.records):
@@ -94,7 +89,7 @@ def test_both_receive_paths_give_the_same_kind_of_records(channel, stack, receiv
     start(stack, Ws22Emulator(plant, clock, channel=channel),
           DriverControlsEmulator(plant, clock, channel=channel))
     sink = Sink()
-    driver = MotorCanDriver(CanSettings(interface="virtual", channel=channel,
+    driver = MotorCanDriver(CanConfig(interface="virtual", channel=channel,
                                         receive=receive), sink, clock)
     start(stack, driver)
     assert wait_for(lambda: sink.topics()["/motor/state"] >= 10, 10.0)
@@ -109,7 +104,7 @@ def test_both_receive_paths_give_the_same_kind_of_records(channel, stack, receiv
 
 def test_an_unknown_receive_mode_is_refused():
     with pytest.raises(ConfigError, match="receive"):
-        MotorCanDriver(CanSettings(interface="virtual", channel="x", receive="polling"),
+        MotorCanDriver(CanConfig(interface="virtual", channel="x", receive="polling"),
                        Sink(), Clock())
 
 
@@ -120,9 +115,9 @@ def test_rtr_polling_of_a_quiet_controller(channel, stack):
     quiet.periods.clear()  # broadcasts disabled: only RTRs get answers
     start(stack, Ws22Emulator(plant, clock, channel=channel, device=quiet))
     sink = Sink()
-    poll = PollSettings(mode="rtr", rate_hz=20, messages=("BusMeasurement",
-                                                          "VelocityMeasurement"))
-    driver = MotorCanDriver(CanSettings(interface="virtual", channel=channel, poll=poll),
+    poll = CanPollConfig(mode="rtr", rate_hz=20,
+                         messages="BusMeasurement, VelocityMeasurement")
+    driver = MotorCanDriver(CanConfig(interface="virtual", channel=channel, poll=poll),
                             sink, clock)
     start(stack, driver)
     assert wait_for(lambda: sink.topics()["/motor/VelocityMeasurement"] >= 5, 5.0)
@@ -136,8 +131,8 @@ def test_mitsuba_request_polling(channel, stack):
     plant = TrackTrajectory(start_utc_ns=clock.now_ns())
     start(stack, MitsubaEmulator(plant, clock, channel=channel))
     sink = Sink()
-    settings = CanSettings(interface="virtual", channel=channel, controller="mitsuba",
-                           poll=PollSettings(mode="mitsuba", rate_hz=20),
+    settings = CanConfig(interface="virtual", channel=channel, controller="mitsuba",
+                           poll=CanPollConfig(mode="mitsuba", rate_hz=20),
                            wheel_radius_m=0.28)
     start(stack, MotorCanDriver(settings, sink, clock))
     assert wait_for(lambda: sink.topics()["/motor/state"] >= 3, 5.0)
@@ -153,8 +148,8 @@ def test_drive_command_sender_keeps_the_controller_out_of_neutral(channel, stack
     plant = TrackTrajectory()
     ws = Ws22Emulator(plant, clock, channel=channel)
     start(stack, ws)
-    drive = DriveSettings(enabled=True, period_s=0.1, velocity_rpm=20000, current=0.2)
-    driver = MotorCanDriver(CanSettings(interface="virtual", channel=channel, drive=drive),
+    drive = CanDriveConfig(enabled=True, period_s=0.1, velocity_rpm=20000, current=0.2)
+    driver = MotorCanDriver(CanConfig(interface="virtual", channel=channel, drive=drive),
                             Sink(), clock)
     driver.start()
     try:
@@ -173,12 +168,15 @@ def test_drive_command_sender_keeps_the_controller_out_of_neutral(channel, stack
 
 
 def test_drive_settings_respect_the_watchdog():
-    with pytest.raises(ValueError, match="250 ms"):
-        check_drive(DriveSettings(enabled=True, period_s=0.2))
-    with pytest.raises(ValueError, match="fraction"):
-        check_drive(DriveSettings(enabled=True, current=100.0))
+    with pytest.raises(ConfigError, match="250 ms"):
+        CanDriveConfig(enabled=True, period_s=0.2).check()
+    with pytest.raises(ConfigError, match="fraction"):
+        CanDriveConfig(enabled=True, current=100.0).check()
+    with pytest.raises(ConfigError, match="fraction"):  # the driver holds itself to them
+        MotorCanDriver(CanConfig(interface="virtual", channel="x", drive=CanDriveConfig(
+            enabled=True, current=100.0)), Sink(), Clock())
     with pytest.raises(ConfigError, match="drive commands are off"):
-        MotorCanDriver(CanSettings(), Sink(), Clock()).set_drive(0, 0.1)
+        MotorCanDriver(CanConfig(), Sink(), Clock()).set_drive(0, 0.1)
 
 
 def test_error_frames_and_bus_off_in_health(channel, stack):
@@ -186,7 +184,7 @@ def test_error_frames_and_bus_off_in_health(channel, stack):
     plant = TrackTrajectory()
     faults = FaultSchedule((Fault("error_frames", 0.3, 0.7, 1.0), Fault("bus_off", 1.3, 0.5)))
     start(stack, Ws22Emulator(plant, clock, channel=channel, faults=faults))
-    driver = MotorCanDriver(CanSettings(interface="virtual", channel=channel), Sink(), clock)
+    driver = MotorCanDriver(CanConfig(interface="virtual", channel=channel), Sink(), clock)
     start(stack, driver)
     assert wait_for(lambda: driver.health()["errors_by_kind"].get("bus_off"), 5.0)
     assert driver.health()["bus_state"] == "bus_off"
@@ -226,7 +224,7 @@ def test_lost_adapter_reconnects_with_backoff():
         return DyingBus(frames=20)
 
     sink = Sink()
-    driver = MotorCanDriver(CanSettings(), sink, Clock(), bus_factory=factory, backoff=FAST)
+    driver = MotorCanDriver(CanConfig(), sink, Clock(), bus_factory=factory, backoff=FAST)
     driver.start()
     try:
         assert wait_for(lambda: driver.health()["reconnects"] >= 2, 5.0)
@@ -262,8 +260,8 @@ def test_gateway_builds_the_can_driver_and_names_bad_keys(tmp_path):
 
 
 def test_open_bus_passes_interface_options():
-    bus = open_bus(CanSettings(interface="virtual", channel="opts", bitrate=None,
-                               bus_options={"receive_own_messages": True}))
+    bus = open_bus(CanConfig(interface="virtual", channel="opts", bitrate=None,
+                             options=ParamMap.of(receive_own_messages=True)))
     try:
         bus.send(can.Message(arbitration_id=1, is_extended_id=False))
         assert bus.recv(1.0) is not None
@@ -290,7 +288,7 @@ def test_receive_linger_batches_frames_but_keeps_their_receive_times(channel, st
 
     clock = Clock()
     sink = Sink()
-    driver = MotorCanDriver(CanSettings(interface="virtual", channel=channel, rx_linger_s=0.05),
+    driver = MotorCanDriver(CanConfig(interface="virtual", channel=channel, rx_linger_s=0.05),
                             sink, clock)
     assert driver.rx_linger_s == 0.05
     start(stack, driver)
@@ -314,12 +312,12 @@ def test_receive_linger_batches_frames_but_keeps_their_receive_times(channel, st
 
 
 def test_receive_linger_defaults_by_interface():
-    assert MotorCanDriver(CanSettings(interface="virtual", channel="x"), Sink(),
+    assert MotorCanDriver(CanConfig(interface="virtual", channel="x"), Sink(),
                           Clock()).rx_linger_s == 0.05
-    assert MotorCanDriver(CanSettings(interface="slcan", channel="x"), Sink(),
+    assert MotorCanDriver(CanConfig(interface="slcan", channel="x"), Sink(),
                           Clock()).rx_linger_s == 0.0
     with pytest.raises(ConfigError, match="rx_linger_s"):
-        MotorCanDriver(CanSettings(interface="virtual", channel="x", rx_linger_s=1.0), Sink(),
+        MotorCanDriver(CanConfig(interface="virtual", channel="x", rx_linger_s=1.0), Sink(),
                        Clock())
 
 
@@ -357,7 +355,7 @@ def test_a_burst_is_decoded_and_handed_to_the_bus_at_once():
             self.calls.append(list(records))
 
     hub = Hub()
-    driver = MotorCanDriver(CanSettings(), hub.publish, Clock(),
+    driver = MotorCanDriver(CanConfig(), hub.publish, Clock(),
                             bus_factory=lambda *a: BurstBus(), backoff=FAST)
     driver.start()
     try:

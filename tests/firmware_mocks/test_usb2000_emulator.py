@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from drivers.daq import stream_protocol as sp
-from drivers.daq.api import BackendOptions
-from drivers.daq.driver import DaqDriver, DaqSettings
+from drivers.daq.config import DaqConfig
+from drivers.daq.driver import DaqDriver
 from drivers.daq.sensors import reference_channels
 from firmware_mocks.faults import Fault, FaultSchedule
 from firmware_mocks.pty_link import PtyPort
@@ -105,8 +105,7 @@ def pty_rig(tmp_path):
                               faults=FaultSchedule(tuple(faults)), seed=3)
         emu.start()
         records = []
-        drv = DaqDriver(DaqSettings(options=BackendOptions(port=str(tmp_path / "daq"),
-                                                           reply_timeout_s=0.5), **settings),
+        drv = DaqDriver(DaqConfig(port=str(tmp_path / "daq"), reply_timeout_s=0.5, **settings),
                         reference_channels(), records.append, clock)
         made.append((drv, emu))
         drv.start()
