@@ -32,11 +32,11 @@ class CanPollConfig:
     ``request_id`` with bitmask ``request_mask`` at ``rate_hz``.
     """
 
-    mode: PollMode = "none"
-    rate_hz: float = 5.0
-    messages: str = ""
-    request_id: int = MITSUBA_REQUEST_ID
-    request_mask: int = 0x07
+    mode: PollMode = "none"  # rtr (WS22 RTR polls) or mitsuba (request bitmask frame)
+    rate_hz: float = 5.0  # polls per second
+    messages: str = ""  # rtr: comma-separated DBC message names ("" = every periodic one)
+    request_id: int = MITSUBA_REQUEST_ID  # mitsuba: request frame id
+    request_mask: int = 0x07  # mitsuba: request bitmask
 
     @property
     def message_names(self) -> tuple[str, ...]:
@@ -56,11 +56,13 @@ class CanDriveConfig:
     sent and the controller coasts after 250 ms.
     """
 
-    enabled: bool = False
+    enabled: bool = False  # send drive commands (hardware-in-the-loop rigs only)
+    # drive-command period (≤ 0.125: the WS22 coasts 250 ms after the last one)
     period_s: float = 0.1
-    velocity_rpm: float = 0.0
-    current: float = 0.0
-    bus_current: float = 1.0
+    velocity_rpm: float = 0.0  # the setpoint rpm (±20000 = torque mode)
+    current: float = 0.0  # the current setpoint as a fraction 0..1
+    bus_current: float = 1.0  # the bus-current limit as a fraction 0..1
+    # setpoints from MotorCanDriver.set_drive expire after this long (0 = never)
     hold_s: float = 0.0
 
     def check(self, prefix: str = "drive") -> None:
@@ -87,20 +89,20 @@ class CanSignalsConfig:
     ``bus_current_sign`` names a direction bit (1 = negative); ``trigger`` the message
     that publishes the state."""
 
-    speed_rpm: str = ""
-    speed_m_s: str = ""
-    bus_voltage_v: str = ""
-    bus_current_a: str = ""
-    phase_current_a: str = ""
-    motor_temp_c: str = ""
-    heatsink_temp_c: str = ""
-    dsp_temp_c: str = ""
-    odometer_m: str = ""
-    bus_ah: str = ""
-    limit_flags: str = ""
-    error_flags: str = ""
-    bus_current_sign: str = ""
-    trigger: str = ""
+    speed_rpm: str = ""  # the signal that feeds /motor/state speed_rpm
+    speed_m_s: str = ""  # the signal that feeds /motor/state speed_m_s
+    bus_voltage_v: str = ""  # the signal that feeds /motor/state bus_voltage_v
+    bus_current_a: str = ""  # the signal that feeds /motor/state bus_current_a
+    phase_current_a: str = ""  # the signal that feeds /motor/state phase_current_a
+    motor_temp_c: str = ""  # the signal that feeds /motor/state motor_temp_c
+    heatsink_temp_c: str = ""  # the signal that feeds /motor/state heatsink_temp_c
+    dsp_temp_c: str = ""  # the signal that feeds /motor/state dsp_temp_c
+    odometer_m: str = ""  # the signal that feeds /motor/state odometer_m
+    bus_ah: str = ""  # the signal that feeds /motor/state bus_ah
+    limit_flags: str = ""  # the signal that feeds /motor/state limit_flags
+    error_flags: str = ""  # the signal that feeds /motor/state error_flags
+    bus_current_sign: str = ""  # direction bit of bus_current_a (1 = negative)
+    trigger: str = ""  # the message that publishes the state
 
     def overrides(self) -> dict[str, str]:
         """The fields given a signal (the rest keep the controller's preset)."""
@@ -119,19 +121,23 @@ class CanConfig:
     they are (``[devices.can.options]``).
     """
 
-    enabled: bool = True
+    enabled: bool = True  # read the CAN motor controller
+    # wavesculptor22 or mitsuba: the built-in DBC, default signal map and mock
     controller: Controller = "wavesculptor22"
-    interface: str = "socketcan"
-    channel: str = "can0"
-    bitrate: int | None = 500000
-    dbc: str = ""
+    interface: str = "socketcan"  # any python-can interface name (slcan, pcan, kvaser, virtual, …)
+    channel: str = "can0"  # interface channel (slcan: the serial port)
+    bitrate: int | None = 500000  # CAN bit rate (WS22 default 500 k)
+    dbc: str = ""  # a DBC file instead of the built-in one
+    # the controller's base (a multiple of 0x20; unset: WS22 0x400); with dbc, where that DBC's
+    # lowest 32-id window sits on the wire
     base_address: int | None = None
-    dc_base_address: int = 0x500
-    wheel_radius_m: float = 0.0
-    tty_baudrate: int = 115200
-    sleep_after_open_s: float = 2.0
+    dc_base_address: int = 0x500  # the WS22 driver-controls base (drive commands)
+    wheel_radius_m: float = 0.0  # > 0: speed_m_s from rpm when the DBC has no vehicle speed
+    tty_baudrate: int = 115200  # slcan: serial baud
+    sleep_after_open_s: float = 2.0  # slcan: settle time after opening the port
+    # slcan: poll the F status flags (bus errors, error passive) this often; 0 = off
     status_poll_s: float = 1.0
-    stall_s: float = 2.0
+    stall_s: float = 2.0  # silence longer than this counts as a stall
     # Reception (docs/PERFORMANCE.md): "burst" is the driver's own receive thread, a burst
     # per wake-up; "notifier" python-can's Notifier, a callback per frame (three times the
     # CPU). After an idle frame the reader waits rx_linger_s to take the next ones together
@@ -140,12 +146,18 @@ class CanConfig:
     # times (Z1), which let it batch reads (rx_batch_s; unset: automatic while frames are
     # stamped, 0: off).
     receive: ReceiveMode = "burst"
+    # after an idle frame, wait this long (0..0.1 s) to take the next frames together; unset: 50 ms
+    # on virtual, 20 ms on socketcan (stamps keep the interface's receive time), 0 otherwise
     rx_linger_s: float | None = None
+    # slcan: batch reads over this period (0..0.1 s); unset: automatic while frames carry adapter
+    # timestamps (sized to the tty buffer), 0: off
     rx_batch_s: float | None = None
+    # slcan: switch on the adapter's own receive timestamps (Z1) and stamp frames with them
     adapter_timestamps: bool = True
     poll: CanPollConfig = field(default_factory=CanPollConfig)
     drive: CanDriveConfig = field(default_factory=CanDriveConfig)
     signals: CanSignalsConfig = field(default_factory=CanSignalsConfig)
+    # options passed as they are to the python-can interface (e.g. receive_own_messages)
     options: ParamMap = field(default_factory=ParamMap)
 
     def bus_options(self) -> dict[str, Any]:

@@ -795,11 +795,11 @@ def format_date(utc_ns_value: int) -> str:
 class NmeaConfig:
     """A GPS receiver streaming NMEA 0183 on its own serial port."""
 
-    enabled: bool = True
-    port: str = "/dev/ttyUSB1"
+    enabled: bool = True  # read the NMEA receiver
+    port: str = "/dev/ttyUSB1"  # serial port
     baud: int = 38400  # 5 Hz with all seven sentences needs > 9600 baud
-    strict_checksum: bool = True
-    rate_hz: float = 5.0
+    strict_checksum: bool = True  # reject sentences without a checksum
+    rate_hz: float = 5.0  # epochs per second (emulator)
     raw: bool = False  # also log the raw bytes on /raw/nmea for re-decoding
 
     def check(self, where: str = "devices.nmea", source: str = "") -> None:

@@ -641,16 +641,16 @@ class Wtgahrs1Config:
     to the device (unlock, set, save, read back) at every connect.
     """
 
-    enabled: bool = True
-    port: str = "/dev/ttyUSB0"
-    baud: int = 115200
-    probe: bool = True
-    configure: bool = False
-    rsw: int = 0x07DE
-    rate_hz: float = 10.0
-    set_baud: int | None = None
-    ground_speed_unit: SpeedUnit = "km/h"
-    uere_m: float = 2.5
+    enabled: bool = True  # read the WTGAHRS1
+    port: str = "/dev/ttyUSB0"  # serial port
+    baud: int = 115200  # baud to open at
+    probe: bool = True  # probe other bauds when this one yields nothing
+    configure: bool = False  # write rsw and rate_hz to the device at connect
+    rsw: int = 0x07DE  # output content (0x51–0x54, 0x56–0x5A)
+    rate_hz: float = 10.0  # output rate (0.2, 0.5, 1, 2, 5, 10, 20, 50, 100, 125, 200)
+    set_baud: int | None = None  # switch the device to this baud after connecting
+    ground_speed_unit: SpeedUnit = "km/h"  # unit of the 0x58 speed field
+    uere_m: float = 2.5  # range error behind the HDOP-based position covariance
     raw: bool = False  # also log the raw bytes on /raw/wtgahrs1 for re-decoding
 
     def check(self, where: str = "devices.wtgahrs1", source: str = "") -> None:

@@ -24,20 +24,24 @@ class DaqConfig:
     any ``[devices.daq.channels.NAME]`` table replaces that whole map.
     """
 
-    enabled: bool = True
+    enabled: bool = True  # read the DAQ board
     backend: str = "stream"  # a name of drivers.daq.BACKENDS
-    port: str = "/dev/ttyACM0"
+    port: str = "/dev/ttyACM0"  # stream: the USB-CDC port
     device: str = ""  # uldaq: product name or unique id; "" = the first MCC device found
-    rate_hz: float = 200.0
+    rate_hz: float = 200.0  # scans per second requested (the actual rate is used)
     block_scans: int = 0  # 0 = about ten blocks a second
     publish_hz: float = 10.0  # engineering topics: means over rate/publish_hz scans
+    # restart the scan after a counter gap (an overrun always restarts it)
     restart_on_gap: bool = True
-    stall_s: float = 1.0
-    max_slew_ppm: float = 2000.0
-    reply_timeout_s: float = 1.0
+    stall_s: float = 1.0  # no data for max(this, 5 blocks) is a stall: segment ends, scan restarts
+    max_slew_ppm: float = 2000.0  # how fast published scan times may steer towards the fitted line
+    reply_timeout_s: float = 1.0  # stream: a command unanswered this long means the link is broken
     raw: bool = False  # also log the raw bytes on /raw/daq (stream backend)
     read_timeout_s: float = 0.05  # the driver's longest wait for blocks in one read
     publish_volts: bool = True  # /daq/volts: every block's volts (the raw measurement)
+    # the channel map, one [devices.daq.channels.NAME] table each: ai, range, mode, sensor and its
+    # parameters, trim_gain, trim_offset, min, max, tolerance, topic, field, assumption (see the
+    # README's "DAQ board and sensors"); empty: the reference car's map
     channels: TableMap = field(default_factory=TableMap)
 
     @property

@@ -11,7 +11,7 @@ import logging
 import sys
 from collections.abc import Sequence
 
-from gateway.cli import bench, cloud, decode, demo, emulate, log, report, run, twin
+from gateway.cli import bench, cloud, config, decode, demo, emulate, log, report, run, twin
 from gateway.cli.exits import EXIT_FAILURE, EXIT_OK, exit_status
 from gateway.core.errors import SungateError
 
@@ -46,6 +46,10 @@ COMMANDS = (
      "Reads MCAP segments (or folders of them) and writes one self-contained HTML page: "
      "span, distance, energy measured vs twin, device health, plots of speed, power, light, "
      "energy, SOC and the track, and the topics with their rates."),
+    ("config", config, "the car file: every key with its default, or check a file",
+     "Prints the annotated default car file (--defaults: every key, its default and what it "
+     "means, as TOML that loads to the built-in reference car), or loads a car file and "
+     "reports it (--check)."),
     ("bench", bench, "run the benchmarks and print their figures",
      "Runs bench/bench_NAME.py from the source checkout."),
 )

@@ -32,20 +32,23 @@ ID_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
 class VehicleConfig:
     """Which car this is."""
 
-    id: str = "sun-shuttle-3"
+    id: str = "sun-shuttle-3"  # vehicle id ([A-Za-z0-9][A-Za-z0-9_.-]{0,63})
 
 
 @dataclass(frozen=True, slots=True)
 class LoggingConfig:
     """Where and how the MCAP log is written."""
 
-    data_dir: str = "data"
+    data_dir: str = "data"  # log folder (--data overrides)
+    # close the open chunk and fsync this often: the most a crash loses
     flush_interval_s: float = 1.0
-    segment_max_mb: float = 64.0
-    segment_max_s: float = 600.0
+    segment_max_mb: float = 64.0  # rotate a segment at this size
+    segment_max_s: float = 600.0  # rotate a segment after this long
+    # every_flush, interval (at most every fsync_interval_s) or never; only fsynced bytes count as
+    # durable (and are shipped)
     fsync: FsyncPolicy = "every_flush"
     fsync_interval_s: float = 1.0  # with fsync = "interval"
-    compression: Compression = "zstd"
+    compression: Compression = "zstd"  # zstd, lz4 or none
     budget_mb: float = 8192.0  # the vehicle's log; confirmed segments go first beyond it
     floor_free_mb: float = 256.0  # below this much free disk, new data is refused
     recover_on_start: bool = True  # seal torn segments of earlier runs at start
@@ -66,7 +69,7 @@ class DevicesConfig:
 class HealthConfig:
     """How often ``/gateway/health`` is published."""
 
-    interval_s: float = 1.0
+    interval_s: float = 1.0  # how often /gateway/health is published
 
 
 @dataclass(frozen=True, slots=True)
@@ -75,18 +78,21 @@ class UplinkConfig:
     ``host`` is empty. ``cafile`` pins the cloud's CA and implies TLS; plaintext is
     allowed only to a loopback address."""
 
+    # the cloud receiver (docs/protocols/uplink.md); empty: no uplink (--cloud overrides)
     host: str = ""
-    port: int = 7700
-    token: str = ""
-    cafile: str = ""
-    tls: bool = False
-    server_hostname: str = ""
+    port: int = 7700  # the cloud receiver's port (--cloud overrides)
+    token: str = ""  # the vehicle's token (--token)
+    cafile: str = ""  # pin the cloud's CA (implies TLS); plaintext only to loopback
+    tls: bool = False  # TLS with the system CAs; plaintext only to loopback
+    server_hostname: str = ""  # the name checked in the cloud's certificate
     client_cert: str = ""  # optional mTLS: PEM chain naming the vehicle
-    client_key: str = ""
+    client_key: str = ""  # key of the optional client certificate (mTLS)
+    # heartbeat interval; a silent peer is dead after three (plus TCP keepalive and
+    # TCP_USER_TIMEOUT)
     heartbeat_s: float = 20.0
-    window_bytes: int = 4 << 20
+    window_bytes: int = 4 << 20  # bytes in flight before an ACK
     rate_bytes_s: float = 0.0  # optional bandwidth cap (0: none)
-    drain_timeout_s: float = 30.0
+    drain_timeout_s: float = 30.0  # after stopping, keep shipping this long (--drain-timeout)
     compression: Literal["zstd", "none"] = "zstd"  # offered in HELLO ("none": off)
     compression_level: int = 16  # zstd level of the live stream, 1..19
     recode: bool = True  # send the log's zstd chunks as their content (APPEND_CODED)
@@ -96,11 +102,11 @@ class UplinkConfig:
 class MockConfig:
     """The emulated devices used by ``--mock`` and ``sungate demo``."""
 
-    seed: int = 1
-    wtgahrs1_factory_baud: int = 115200
+    seed: int = 1  # emulators' random seed
+    wtgahrs1_factory_baud: int = 115200  # baud the emulated WTGAHRS1 starts at
     daq_noise_v: float = 0.0003  # emulated DAQ: Gaussian noise per sample
     daq_clock_error_ppm: float = 25.0  # emulated DAQ: its sample clock runs this fast
-    nmea_talker: str = "GN"
+    nmea_talker: str = "GN"  # talker of the emulated receiver
 
 
 @dataclass(frozen=True, slots=True)
@@ -109,8 +115,12 @@ class TwinSection:
     from ``sungate twin fit`` (empty: the built-in model); ``[twin.car]`` holds the car as
     its team knows it (mass_kg, cd, ...; see docs/TWIN.md), never the plant's truth."""
 
+    # run the twin beside the live data (/twin/state, /twin/energy, /twin/params, /twin/model)
     enabled: bool = True
+    # a model file from sungate twin fit ("" = the built-in model); attached to the session's log
     model: str = ""
+    # the car as its team knows it (docs/TWIN.md; every log segment records it): mass_kg, cd,
+    # frontal_area_m2, crr, pv_area_m2, battery_kwh, ...
     car: ParamMap = field(default_factory=ParamMap)
 
 
