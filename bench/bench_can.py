@@ -228,7 +228,7 @@ while b"O\r" not in seen:
 sys.stdin.readline()
 while select.select([fd], [], [], 0)[0]:
     seen += os.read(fd, 4096)
-stamps = seen.rfind(b"Z1\r") > seen.rfind(b"Z0\r")  # Z1 after open? (spec section 3)
+stamps = seen.rfind(b"Z1\r") > seen.rfind(b"Z0\r")  # Z1 after open? (docs/devices/can.md)
 start = time.perf_counter()
 k = 0
 while (now := time.perf_counter()) < start + seconds:

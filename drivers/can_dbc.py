@@ -3,9 +3,10 @@
 :class:`MotorDecoder` is sans-IO: frames in, records out (``/can/raw`` for every frame,
 ``/motor/<message>`` for each decoded one, ``/motor/state`` with units when the state's
 trigger message arrives). It is shared by the live driver, ``sungate decode can`` and
-the benchmarks. The built-in DBCs (``drivers/dbc/``) were written from the spec facts;
-a WaveSculptor22 at another base address is matched by rebasing its 32-id window
-(spec can_motor_controller.md §1.2).
+the benchmarks. The built-in DBCs (``drivers/dbc/``) were written from the facts in
+docs/devices/can.md ("Built-in DBCs"); a WaveSculptor22 at another base address is matched
+by rebasing its 32-id window (docs/devices/can.md, "WaveSculptor22: identifiers and base
+address").
 """
 
 from __future__ import annotations
@@ -74,7 +75,8 @@ PRESETS: Mapping[str, Mapping[str, str]] = {
     },
 }
 
-#: WS22 limit-flag bits (spec §1.5), for readable logs and the emulator.
+#: WS22 limit-flag bits (docs/devices/can.md, "WaveSculptor22: status flags"), for readable
+#: logs and the emulator.
 WS22_LIMIT_BITS: Mapping[str, int] = {
     "output_voltage_pwm": 0, "motor_current": 1, "velocity": 2, "bus_current": 3,
     "bus_voltage_upper": 4, "bus_voltage_lower": 5, "temperature": 6,

@@ -124,7 +124,11 @@ def from_message(msg: can.Message) -> CanFrame:
 
 def to_message(frame: CanFrame, *, timestamp: float = 0.0, channel: str | int | None = None
                ) -> can.Message:
-    """The python-can message for ``frame`` (``is_extended_id`` set explicitly: §5)."""
+    """The python-can message for ``frame``.
+
+    ``is_extended_id`` is set explicitly: python-can defaults to True (docs/devices/can.md,
+    "python-can virtual interface").
+    """
     return can.Message(arbitration_id=frame.arbitration_id, is_extended_id=frame.extended,
                        is_remote_frame=frame.remote, is_error_frame=frame.error,
                        dlc=frame.dlc, data=None if frame.remote else frame.data,

@@ -3,8 +3,8 @@
 Both directions are here: :class:`HostDecoder` reads what an adapter sends (frames,
 CR/BEL replies, ``z``/``Z`` acks, ``F`` status, ``V``/``v``/``N`` replies) and
 :class:`CommandDecoder` reads what a host sends (the adapter's side, used by the
-emulated adapter). Lines end with CR; BEL is the error reply. Facts: spec
-can_motor_controller.md §3. Malformed input never raises out of ``feed``: it is counted
+emulated adapter). Lines end with CR; BEL is the error reply. Facts: docs/devices/can.md,
+"LAWICEL / slcan protocol". Malformed input never raises out of ``feed``: it is counted
 (``bad_lines``, ``skipped_bytes``) and the stream resynchronises at the next terminator.
 """
 
@@ -54,7 +54,8 @@ FLAG_NAMES: Mapping[int, str] = {
 }
 
 TIMESTAMP_WRAP_MS = 60_000
-#: Longest classic line is 31 bytes with CR (§3); anything longer is garbage.
+#: Longest classic line is 31 bytes with CR (docs/devices/can.md, "LAWICEL / slcan
+#: protocol"); anything longer is garbage.
 MAX_LINE = 40
 _HEX = frozenset(b"0123456789ABCDEFabcdef")
 _HEX_DIGITS = b"0123456789ABCDEFabcdef"  # for bytes.translate(None, ...): deletes them

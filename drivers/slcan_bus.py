@@ -4,7 +4,8 @@ The stock interface opens, configures and sends exactly as before (it is the par
 class); only reception differs. Stock ``slcan`` reads one byte per call, raises
 ``ValueError`` out of ``recv`` on a malformed line and, after one non-ASCII byte, keeps
 failing on every later line because its buffer is never cleared; it also drops ``F``
-replies and every BEL, so error flags and refused commands stay invisible (spec §4).
+replies and every BEL, so error flags and refused commands stay invisible
+(docs/devices/can.md, "python-can slcan interface").
 :class:`SlcanBus` reads what is waiting in one call, parses it with
 :class:`drivers.lawicel.HostDecoder` (bad lines are counted, never raised) and reports
 ``F`` status replies and BELs to callbacks, which is how the driver sees bus errors,
@@ -83,7 +84,8 @@ class SlcanBus(slcanBus):
         self._channel_name = channel
         super().__init__(channel, **kwargs)
         if adapter_timestamps:
-            # Zn is accepted only while closed (spec section 3); a CANUSB keeps it in EEPROM.
+            # Zn is accepted only while closed; a CANUSB keeps it in EEPROM
+            # (docs/devices/can.md, "LAWICEL / slcan protocol").
             self.close()
             self._write("Z1")
             self.open()

@@ -43,7 +43,8 @@ PROT_STUFF = 0x04  # data[2] of a protocol-error frame: bit-stuffing error
 
 
 def open_virtual(channel: str) -> can.BusABC:
-    """A python-can virtual bus on ``channel`` (in-process only: spec §5)."""
+    """A python-can virtual bus on ``channel`` (in-process only: docs/devices/can.md,
+    "python-can virtual interface")."""
     return can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
 
 

@@ -2,9 +2,10 @@
 
 It answers the request frame (``0x08F89540``, one byte: bit 0 → Frame0, bit 1 → Frame1,
 bit 2 → Frame2) and RTRs on the response ids (some teams poll that way), with values from
-the plant. Frames are encoded with a DBC: the project's own (written from the spec's
-layout) by default, or any team DBC with the same message names, e.g. UBC's Brightside
-DBC. Layout facts: spec can_motor_controller.md §2 (team DBCs; unverified).
+the plant. Frames are encoded with a DBC: the project's own (written from the layout in
+docs/devices/can.md) by default, or any team DBC with the same message names, e.g. UBC's
+Brightside DBC. Layout facts: docs/devices/can.md, "Mitsuba M2096D (unverified)" (team
+DBCs; unverified).
 """
 
 from __future__ import annotations

@@ -4,7 +4,7 @@ The cell is a Panasonic NCR18650PF: its OCV table below is the mean of the C/20 
 and charge curves of Kollmeyer (2018), "Panasonic 18650PF Li-ion Battery Data", Mendeley
 Data V1, doi:10.17632/wykht8y7tg.1 (CC BY 4.0), resampled to 5 % SOC steps (the mean of
 the two branches cancels most of the hysteresis). Resistances follow the shape of
-PyBaMM's ECM_Example (spec C.8): quadratic in SOC, Arrhenius in temperature.
+PyBaMM's ECM_Example (docs/PLANT.md §5): quadratic in SOC, Arrhenius in temperature.
 """
 
 from __future__ import annotations

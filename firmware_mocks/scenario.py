@@ -114,7 +114,7 @@ class PlantConfig:
     """Hidden truth of the plant (what the twin must not know), with its step rate."""
 
     step_hz: float = _num(100.0, 100.0, 2000.0)
-    # Tyres: lateral (cornering) stiffness per unit load, 1/rad (spec C.2).
+    # Tyres: lateral (cornering) stiffness per unit load, 1/rad (docs/PLANT.md §2.2).
     cornering_stiffness_per_rad: float = _num(10.0, 1.0, 100.0)
     stray_force_n: float = _num(6.0, 0.0, 1000.0)  # bearings, brake drag, scrub
     stray_force_n_per_m_s: float = _num(0.3, 0.0, 100.0)

@@ -3,11 +3,12 @@
 :class:`SlcanAdapterDevice` is the sans-IO adapter: the LAWICEL command set (``Sn``/``s``
 bit rates while closed, ``O``/``L``/``C``, ``t``/``T``/``r``/``R`` transmit with ``z``/``Z``
 acks, ``F`` status, ``Zn`` timestamps, ``V``/``v``/``N``, ``M``/``m`` acceptance
-registers) with CR/BEL replies as in spec §3. :class:`SlcanAdapterEmulator` runs it on a
-:class:`~firmware_mocks.pty_link.PtyPort` so python-can's ``slcan`` interface opens the pty
-path like ``/dev/ttyACM0``; the CAN side is a python-can ``virtual`` channel shared with
-the emulated nodes (WaveSculptor22, ...). Unplugging powers the adapter down: after a
-replug it is closed and has no bit rate, like a fresh USB device.
+registers) with CR/BEL replies as in docs/devices/can.md, "LAWICEL / slcan protocol".
+:class:`SlcanAdapterEmulator` runs it on a :class:`~firmware_mocks.pty_link.PtyPort` so
+python-can's ``slcan`` interface opens the pty path like ``/dev/ttyACM0``; the CAN side
+is a python-can ``virtual`` channel shared with the emulated nodes (WaveSculptor22, ...).
+Unplugging powers the adapter down: after a replug it is closed and has no bit rate, like
+a fresh USB device.
 """
 
 from __future__ import annotations

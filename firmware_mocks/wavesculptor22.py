@@ -35,7 +35,8 @@ from firmware_mocks.plant_interface import MotorState, Plant, PowerState
 log = logging.getLogger(__name__)
 
 TRITIUM_ID = 0x00004003  # the manual's device identifier
-BOOTLOADER_ID = 0x7F1  # sent once after a reset (spec §1.1)
+# sent once after a reset (docs/devices/can.md, "WaveSculptor22: link layer")
+BOOTLOADER_ID = 0x7F1
 ACTMOT = int.from_bytes(b"ACTMOT", "little")
 TORQUE_MODE_RPM = 20_000.0  # an unreachable velocity: the current loop limits
 RESET_PAUSE_S = 0.1
@@ -252,7 +253,8 @@ class Ws22Emulator(CanNodeEmulator):
 class DriverControlsEmulator(CanNodeEmulator):
     """The driver-controls board: drive + power commands every 100 ms, its ID every 1 s.
 
-    Torque mode (spec §1.6): velocity ±20000 rpm, current = the plant's pedal position.
+    Torque mode: velocity ±20000 rpm, current = the plant's pedal position
+    (docs/devices/can.md, "WaveSculptor22: drive commands and watchdog").
     """
 
     name = "driver-controls"

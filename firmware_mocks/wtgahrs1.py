@@ -5,7 +5,8 @@ unlock window, and packet bytes built by the driver's own encoder from the plant
 state. :class:`Wtgahrs1Emulator` runs it on a :class:`~firmware_mocks.pty_link.PtyPort`:
 when the host's baud differs from the device's, the host gets only line noise and its
 commands are lost, as on a real UART. When the configured output does not fit the baud
-the output rate drops, as the WT901 manual says the module does (wtgahrs1.md §9).
+the output rate drops, as the WT901 manual says the module does (docs/devices/wtgahrs1.md,
+"Output rate vs baud").
 """
 
 from __future__ import annotations

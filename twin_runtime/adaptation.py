@@ -1,9 +1,9 @@
-"""On-line adaptation: gated, bounded recursive least squares with forgetting (spec C.10).
+"""On-line adaptation: gated, bounded recursive least squares with forgetting.
 
 Three learners, each exposing its value, its variance and how many updates it accepted:
 the lumped road-load force (N; rolling, stray, surface and unmodelled drag lumped, because
 they cannot be told apart at constant speed), the lux→W/m² factor (lux per W/m²), and the
-battery's ohmic resistance.
+battery's ohmic resistance (docs/TWIN.md, "On-line adaptation").
 """
 
 from __future__ import annotations

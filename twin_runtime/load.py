@@ -1,7 +1,8 @@
-"""Longitudinal road load (spec A.5) plus cornering (C.2): the part CarSim played in the paper.
+"""Longitudinal road load plus cornering: the part CarSim played in the paper.
 
 F = ½ρ·C_dA·v_air² + C_rr·m·g·cos θ + m·g·sin θ + δ·m·a + F_stray + F_corner, with
-F_corner = m·a_lat²/(c_α·g) the tyre slip drag of a lateral acceleration a_lat = v·ψ̇.
+F_corner = m·a_lat²/(c_α·g) the tyre slip drag of a lateral acceleration a_lat = v·ψ̇
+(docs/TWIN.md, "The models, and what the paper left open", **Load**).
 """
 
 from __future__ import annotations

@@ -2,7 +2,8 @@
 
 The efficiency comes from a bilinear look-up table when a map is known (fitted from logged
 motor data by :func:`fit_efficiency_map`), otherwise from a physical loss model (copper,
-eddy, windage and a constant controller loss; spec C.7).
+eddy, windage and a constant controller loss; docs/TWIN.md, "The models, and what the paper
+left open").
 """
 
 from __future__ import annotations
@@ -35,10 +36,11 @@ def throttle_from_torque(torque_nm: float, max_torque_nm: float = MAX_TORQUE_NM)
 
 @dataclass(frozen=True, slots=True)
 class LossModel:
-    """P_loss(T, ω) = 3R·(T/(3·K_t))² + k_e·ω² + k_w·ω³ + P_0 (spec C.7).
+    """P_loss(T, ω) = 3R·(T/(3·K_t))² + k_e·ω² + k_w·ω³ + P_0.
 
     Defaults: the CSIRO in-wheel kit's sheet (R 0.0757 Ω, K_t 0.39 Nm/A per phase, 2.6 W eddy
-    and 2.1 W windage at 111 rad/s) with K_t doubled for the 80 Nm motor, plus 15 W controller.
+    and 2.1 W windage at 111 rad/s) with K_t doubled for the 80 Nm motor, plus 15 W controller
+    (docs/TWIN.md, "The models, and what the paper left open", **Motor**).
     """
 
     r_phase_ohm: float = 0.0757

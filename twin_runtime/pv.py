@@ -3,7 +3,7 @@
 Pure physics on floats or numpy arrays, no I/O. The array law is eq. 3 of the paper
 (shunt resistance → ∞) with the paper's eq. 2 for the photocurrent and the saturation
 current, including the ideality factor ``A`` in the exponent of ``I_0``'s temperature
-term (spec twin_models.md A.2; pvlib's De Soto form has no ``A`` there).
+term (docs/TWIN.md, "PV array"; pvlib's De Soto form has no ``A`` there).
 
 Scalars take a pure-Python path (a few µs per call); numpy arrays are solved element-wise
 with the same iteration, vectorised.
@@ -31,7 +31,8 @@ ArrayLike = float | FloatArray
 class CellParams:
     """One cell of the single-diode model (eq. 1–2), with its physical constants.
 
-    Defaults are the SunPower SPR-X22-360 per-cell values of the CEC database (spec C.4):
+    Defaults are the SunPower SPR-X22-360 per-cell values of the CEC database (docs/TWIN.md,
+    "PV array"):
     I_sc, V_oc and α_sc from the datasheet, the CEC fit's ideality 1.09, and a series
     resistance of 5 mΩ per cell chosen so that a 96-cell string gives the datasheet's
     360 W at STC with R_sh = ∞ (the CEC fit's 0.57 mΩ + 210 Ω shunt loss lumped into
@@ -70,7 +71,8 @@ class CellParams:
 
 # The paper's own numbers (§3.2.1): rounded q and k, A = 1.2, E_g = 1.1 eV and
 # α = 1.06e-5 A/K — the latter ~200× too small for a real cell, probably a per-cm² value
-# quoted as per cell (spec C.3). R_s re-chosen so the 96-cell string still gives ~360 W.
+# quoted as per cell (docs/TWIN.md, "PV array"). R_s re-chosen so the 96-cell string still
+# gives ~360 W.
 PAPER_CONSTANTS = CellParams(alpha_sc_a_k=1.06e-5, ideality=1.2, e_g_ev=1.1,
                              r_s_ohm=0.0033, q_c=1.6e-19, k_j_k=1.38e-23)
 
@@ -89,7 +91,7 @@ class ArrayParams:
 
     @property
     def r_s_array_ohm(self) -> float:
-        """The array's equivalent series resistance, (n/m)·R_s,cell (spec A.2)."""
+        """The array's equivalent series resistance, (n/m)·R_s,cell (docs/TWIN.md, "PV array")."""
         return self.n_series / self.m_parallel * self.cell.r_s_ohm
 
     @property
@@ -130,7 +132,7 @@ def saturation_current(cell: CellParams, t_cell_k: ArrayLike) -> ArrayLike:
     """Eq. 2 in the paper's form: I_0 = I_rs·(T/T_r)³·exp[q·E_g/(A·k)·(1/T_r − 1/T)].
 
     Note the ideality factor A in the exponent (the De Soto model has none there): it
-    makes V_oc less temperature-sensitive than real cells (spec A.2).
+    makes V_oc less temperature-sensitive than real cells (docs/TWIN.md, "PV array").
     """
     assert cell.i_rs_a is not None
     c = cell.q_over_ak * cell.e_g_ev  # q·E_g/(A·k), E_g in volts (eV per q), so q·E_g in J

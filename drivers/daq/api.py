@@ -4,7 +4,7 @@ A scan list of (channel, range, mode), a requested rate for which the backend re
 *actual* rate (uldaq ``a_in_scan``, LJM ``eStreamStart``), continuous scanning read in
 blocks that carry the index of their first scan, and a status (backlog, overrun,
 connected). Overrun and unplug surface as :class:`DaqOverrun` and :class:`DaqDisconnected`
-(spec daq_usb2000_and_sensors.md §2). Backends are chosen by name (``drivers.daq``).
+(docs/devices/daq.md, "Backend API model"). Backends are chosen by name (``drivers.daq``).
 """
 
 from __future__ import annotations

@@ -2,8 +2,9 @@
 
 Each sensor is a small frozen value with a vectorised ``forward`` (volts → units) and its
 ``inverse`` (units → volts; the emulator feeds the plant through it). The formulas, test
-vectors and which of them are ASSUMPTIONS are in shared/spec/daq_usb2000_and_sensors.md
-§3–§5. A :class:`Channel` adds the scan-list entry (input, range, mode), a calibration
+vectors and which of them are ASSUMPTIONS are in docs/devices/daq.md ("Signal
+conditioning", "Sensor transfer functions", "Pt100 (Callendar–Van Dusen)"). A
+:class:`Channel` adds the scan-list entry (input, range, mode), a calibration
 trim, the valid range and where the value is published; a :class:`ChannelMap` converts a
 whole block (scans × channels) at once and flags values outside their range instead of
 clipping them.
@@ -29,7 +30,8 @@ log = logging.getLogger(__name__)
 
 Array = np.ndarray
 
-# -- Pt100: Callendar–Van Dusen, IEC 60751 / ITS-90 constants (spec §5) -------------------
+# -- Pt100: Callendar–Van Dusen, IEC 60751 / ITS-90 constants ----------------------------
+# (docs/devices/daq.md, "Pt100 (Callendar–Van Dusen)")
 
 CVD_A = 3.9083e-3
 CVD_B = -5.775e-7
@@ -123,7 +125,8 @@ class CurrentLoop:
 
     lo: float
     hi: float
-    shunt_ohm: float = 250.0  # ASSUMPTION (spec §3): the usual 250 Ω, giving 1–5 V
+    # ASSUMPTION (docs/devices/daq.md, "Signal conditioning"): the usual 250 Ω, giving 1–5 V
+    shunt_ohm: float = 250.0
     i_lo_ma: float = 4.0
     i_hi_ma: float = 20.0
     kind: str = "current_loop"
@@ -149,7 +152,8 @@ class Ratiometric:
     """0.5–4.5 V on a 5 V supply: ``x = lo + (hi − lo)·(V/Vs − 0.1)/0.8``.
 
     ``Vs`` is the measured supply rail when the channel names one (``supply_channel``),
-    else the nominal ``supply_v``: the output scales with the supply (spec §3).
+    else the nominal ``supply_v``: the output scales with the supply (docs/devices/daq.md,
+    "Signal conditioning").
     """
 
     lo: float

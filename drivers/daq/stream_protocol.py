@@ -1,7 +1,8 @@
 """The sungate DAQ streaming protocol: a sans-IO codec shared by the driver and emulator.
 
 This protocol is the project's own invention (the real USB-2000's wire protocol is
-unknown, spec §1.2); docs/protocols/usb2000-stream.md specifies it. Host → device:
+unknown: docs/devices/daq.md, "The board: what is not known");
+docs/protocols/usb2000-stream.md specifies it. Host → device:
 DAQFlex-style ASCII command lines (``?DEV:MFGSER``, ``AISCAN:RATE=200``,
 ``AISCAN:START``). Device → host: binary frames, each with a sync word, a kind, a length
 protected by a header check, and a CRC-32, so that a lost or corrupted frame is detected

@@ -1,6 +1,7 @@
 """Sample index → host time for a device on its own clock, one segment at a time.
 
-timestamping.md §3: within a segment of uninterrupted acquisition ``t(k) = a + b·k``.
+docs/TIME.md, "Sample index to time": within a segment of uninterrupted acquisition
+``t(k) = a + b·k``.
 Each block read gives a point (index of its last scan, arrival time); arrivals are
 never early (latency ≥ 0), so the lower envelope (convex hull) of the points bounds the
 line from above and approaches the minimum-latency line. The slope starts at the

@@ -2,7 +2,8 @@
 
 Every reading is stamped with :meth:`Clock.now_ns`. The mapping from the host monotonic
 clock to UTC is fixed at start and only moves by an explicit, logged step
-(:meth:`Clock.discipline`), so recorded stamps are never rewritten (timestamping.md §2).
+(:meth:`Clock.discipline`), so recorded stamps are never rewritten (docs/TIME.md,
+"Recorded stamps are never rewritten").
 With ``speedup`` X the clock's elapsed time runs X times faster than the host's: the
 whole mock stack then simulates X seconds per wall second.
 """

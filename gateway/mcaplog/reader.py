@@ -3,8 +3,8 @@
 A torn segment (a writer killed or a power cut: no summary, no footer, maybe a partial
 last record) is read on the linear path (``mcap.stream_reader.StreamReader``): every
 message of every complete, CRC-valid chunk, then a clean stop with the byte offset and
-the reason (mcap_logging.md §3.6, §3.7). A short or absurd length never turns into a
-crash or a huge allocation: reads are bounded by the file's size.
+the reason (docs/LOGGING.md, "Reading a torn segment"). A short or absurd length never
+turns into a crash or a huge allocation: reads are bounded by the file's size.
 """
 
 from __future__ import annotations

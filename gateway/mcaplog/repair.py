@@ -4,7 +4,7 @@ A writer that died leaves a file without summary and footer, which indexed reade
 reject. Repair keeps the file's bytes up to the end of its last complete, CRC-valid
 record, cuts the torn tail, and appends Data End, a summary rebuilt from what was kept
 (schemas, channels, statistics, chunk/attachment/metadata indexes, summary offsets),
-the footer and the closing magic (mcap_logging.md §5, "repair in place"). Bytes before
+the footer and the closing magic (docs/LOGGING.md, "Repair in place"). Bytes before
 the cut are never rewritten, so a prefix already shipped to the cloud stays
 byte-identical.
 """

@@ -6,7 +6,7 @@ when it rotates or the sink stops. Every ``flush_interval_s`` the open chunk is 
 and fsynced, so a crash loses at most one interval and the file reads back with
 :mod:`gateway.mcaplog.reader`. An fsync or write failure is fatal for that segment only: it
 is closed without being called durable and the next record opens a new one
-(mcap_logging.md §9, rules 2, 3, 8). The bytes are written by
+(docs/LOGGING.md, "Segment rules" 2, 3 and 8). The bytes are written by
 :class:`gateway.mcaplog.writer.ChunkWriter`, which writes what mcap's ``Writer`` writes.
 """
 
@@ -47,7 +47,8 @@ from gateway.mcaplog.writer import ChunkWriter
 log = logging.getLogger(__name__)
 
 SEQUENCE_LIMIT = 2**32  # MCAP sequence is a u32; it wraps to 1, never to 0 (0 = "unset")
-CHUNK_SIZE = 1024 * 1024  # §9 rule 6: the flush timer, not the chunk size, bounds loss
+# docs/LOGGING.md, "Segment rules" 6: the flush timer, not the chunk size, bounds loss
+CHUNK_SIZE = 1024 * 1024
 MAX_RETRY_BACKOFF_S = 60.0
 _U64_LIMIT = 2**64
 # What a car file may choose ([logging] fsync, compression); the config reads these types.
@@ -369,7 +370,8 @@ class McapSink:
                     stats.unknown_topic_messages += 1
                     stats.unknown_topics.add(topic)
             if new_channel:
-                # §9 rule 3: the channel definition is durable with its first message.
+                # docs/LOGGING.md, "Segment rules" 3: the channel definition is durable
+                # with its first message.
                 self._sync(seg)
         except OSError as exc:
             self._fail(seg, exc, "write")

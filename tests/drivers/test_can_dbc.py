@@ -254,7 +254,8 @@ def test_ubc_dbc_decodes_emulated_mitsuba_frames(shared_data):
     assert [f.arbitration_id for f in only_frame1] == [0x08950225]
     rtr = own.handle(CanFrame(0x08850225, extended=True, remote=True, dlc=8), 1.0, plant)
     assert len(rtr) == 1 and rtr[0].arbitration_id == 0x08850225
-    # The UBC DBC's request signal cannot hold the mask (spec §2): 0x07 reads as 2.
+    # The UBC DBC's request signal cannot hold the mask: 0x07 reads as 2
+    # (docs/devices/can.md, "Mitsuba M2096D (unverified)").
     assert ubc.decode_message(0x08F89540, b"\x07")["RequestForFrames"] == 2
 
 

@@ -1,4 +1,7 @@
-"""LAWICEL codec: spec examples, round trips, and fuzzing (never raises, errors counted)."""
+"""LAWICEL codec: the examples of docs/devices/can.md, round trips, and fuzzing.
+
+The codec never raises; errors are counted.
+"""
 
 from __future__ import annotations
 
@@ -32,7 +35,7 @@ def test_spec_examples():
     longest = lawicel.encode_frame(CanFrame(0x11112222, bytes.fromhex("1122334455667788"),
                                             extended=True), 0xEA5F)
     assert longest == b"T1111222281122334455667788EA5F\r" and len(longest) == 31
-    # python-can's transmissions (spec §4)
+    # python-can's transmissions (docs/devices/can.md, "python-can slcan interface")
     drive = CanFrame(0x501, bytes.fromhex("0080BBC400000000"))
     assert lawicel.encode_frame(drive) == b"t50180080BBC400000000\r"
     assert lawicel.encode_frame(CanFrame(0x08F89540, b"\x07", extended=True)) == \

@@ -1,4 +1,5 @@
-"""Transfer functions against the spec's test vectors, Pt100 against IEC 60751, round trips."""
+"""Transfer functions against the test vectors of docs/devices/daq.md, Pt100 against IEC
+60751, round trips."""
 
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ from hypothesis import strategies as st
 from drivers.daq import sensors as s
 from gateway.core.errors import ConfigError
 
-# spec daq_usb2000_and_sensors.md §4: (sensor, volts, expected value)
+# docs/devices/daq.md, "Sensor transfer functions": (sensor, volts, expected value)
 KSD_4U = s.Linear(30.0)
 KXK_36 = s.Linear(10.0)
 KXK_36_BIPOLAR = s.Hall(20.0, 2.5)
@@ -70,7 +71,7 @@ def test_two_point_linear():
 
 # -- Pt100, IEC 60751 ---------------------------------------------------------------------
 
-IEC_60751 = [  # spec §5.3: (t °C, R Ω)
+IEC_60751 = [  # docs/devices/daq.md, "Pt100 reference values": (t °C, R Ω)
     (-50, 80.3063), (-40, 84.2707), (-30, 88.2217), (-20, 92.1599), (-10, 96.0859),
     (0, 100.0000), (10, 103.9025), (20, 107.7935), (25, 109.7347), (30, 111.6729),
     (40, 115.5408), (50, 119.3971), (60, 123.2419), (70, 127.0751), (80, 130.8968),
@@ -84,7 +85,7 @@ IEC_60751 = [  # spec §5.3: (t °C, R Ω)
 def test_pt100_against_the_iec_60751_table(t, r):
     assert float(s.cvd_resistance(t)) == pytest.approx(r, abs=5e-5)
     assert abs(float(s.cvd_temperature(r)) - t) <= 0.01  # the issue's bound
-    assert abs(float(s.cvd_temperature(r)) - t) <= 2e-4  # the spec's: table rounding only
+    assert abs(float(s.cvd_temperature(r)) - t) <= 2e-4  # docs/devices/daq.md: rounding only
 
 
 def test_pt100_inverse_is_exact_over_the_range():
@@ -93,7 +94,7 @@ def test_pt100_inverse_is_exact_over_the_range():
 
 
 def test_pt100_quadratic_alone_would_fail_below_zero():
-    # The spec's reason for Newton: the quadratic is 0.0198 °C off at −50 °C.
+    # Why Newton (docs/devices/daq.md): the quadratic is 0.0198 °C off at −50 °C.
     r = float(s.cvd_resistance(-50.0))
     quad = (-s.CVD_A + math.sqrt(s.CVD_A**2 - 4 * s.CVD_B * (1 - r / 100))) / (2 * s.CVD_B)
     assert quad - (-50.0) == pytest.approx(-0.0198, abs=2e-4)

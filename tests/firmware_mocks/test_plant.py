@@ -48,7 +48,8 @@ def test_paper_run_reproduces_the_measured_energy(paper: VehiclePlant) -> None:
     assert t.consumed_kwh == pytest.approx(PAPER_CONSUMED_KWH, rel=0.01)
     assert t.solar_kwh == pytest.approx(PAPER_SOLAR_KWH, rel=0.01)
     assert 45 < t.laps < 51  # ~20 km at a little under 40 km/h
-    assert 0.02 < 0.85 - t.soc < 0.05  # spec B.1: 3.7 % net swing
+    # the paper's energies imply a 3.7 % net swing: (1.063 − 0.325) kWh of 20 kWh
+    assert 0.02 < 0.85 - t.soc < 0.05
 
 
 @pytest.mark.parametrize("seed", [5, 9])
@@ -89,7 +90,7 @@ def test_force_balance_at_constant_speed() -> None:
     assert np.mean(f_res[straight]) == pytest.approx(
         17.2 + 0.016 * 600 * G + 6 + 0.3 * 11.1, rel=0.03)
     assert np.mean(f_corner[~straight]) == pytest.approx(
-        600 * (11.11 ** 2 / 36.8) ** 2 / (10 * G), rel=0.05)  # spec C.2: ~70 N
+        600 * (11.11 ** 2 / 36.8) ** 2 / (10 * G), rel=0.05)  # docs/PLANT.md §2.2: ~70 N
     assert np.all(f_corner[straight] == 0)
 
 

@@ -48,7 +48,8 @@ def test_save_reboot_and_factory_defaults():
 def test_register_read_works_locked():
     dev = Wtgahrs1Device(FactorySettings(baud=9600))
     reply = _frames(dev, wit.read_register(wit.REG_RSW), 0.0)
-    assert reply == bytes.fromhex("55 5F DE 07 06 00 02 00 00 00 A1")  # the spec's example
+    # the example of docs/devices/wtgahrs1.md, "Register read"
+    assert reply == bytes.fromhex("55 5F DE 07 06 00 02 00 00 00 A1")
 
 
 def test_output_rate_drops_when_it_does_not_fit_the_baud():

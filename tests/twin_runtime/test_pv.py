@@ -26,7 +26,10 @@ T_REF = 298.15
 
 def _oracle_args(array: ArrayParams, g: float | np.ndarray, t: float | np.ndarray
                  ) -> tuple[object, object, float, float, object]:
-    """Eq. 2 by hand → pvlib's arguments (spec C.6): m·I_ph, m·I_0, R_s, ∞, n·A·k·T/q."""
+    """Eq. 2 by hand → pvlib's arguments: m·I_ph, m·I_0, R_s, ∞, n·A·k·T/q.
+
+    See docs/TWIN.md, "PV array" (pvlib as the test oracle).
+    """
     c, m = array.cell, array.m_parallel
     il = m * photocurrent(c, g, t)
     i0 = m * saturation_current(c, t)
@@ -109,7 +112,8 @@ def test_temperature_coefficients_have_the_right_sign() -> None:
     p50 = mpp(a, 1000.0, T_REF + 25)[0]
     assert p50 < p25
     gamma = (p50 / p25 - 1) / 25
-    assert -0.006 < gamma < -0.001  # %/K of a c-Si module, paper's I_0 form (spec A.2)
+    # %/K of a c-Si module, with the paper's I_0 form (docs/TWIN.md, "PV array")
+    assert -0.006 < gamma < -0.001
     assert photocurrent(a.cell, 1000.0, 330.0) > photocurrent(a.cell, 1000.0, 300.0)
     voc = [a.n_series * a.cell.v_oc_v]
     for t in (310.0, 330.0):  # V_oc falls with temperature

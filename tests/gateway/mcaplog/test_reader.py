@@ -377,7 +377,10 @@ def test_non_json_channel_is_a_log_error_naming_topic(tmp_path: Path) -> None:
 
 
 def test_mcap_indexed_reader_fails_on_a_torn_file() -> None:
-    """Why the linear path exists: make_reader cannot read a file without footer (§3.6)."""
+    """Why the linear path exists: make_reader cannot read a file without footer.
+
+    See docs/LOGGING.md, "Reading a torn segment".
+    """
     buf = io.BytesIO()
     w = Writer(buf)
     w.start()
