@@ -1,11 +1,24 @@
-"""Per-device health counters: what a driver saw, dropped and survived."""
+"""Per-device health counters: what a driver saw, dropped and survived, and what it says.
+
+A device in trouble (cannot be opened, or open but silent) is a WARNING naming the
+device, where it is and why: at once, then at most every :data:`TROUBLE_REPEAT_S` while it
+lasts, and one line when it recovers, so the first hour on a real car shows what is
+wrong at the default log level without flooding it.
+"""
 
 from __future__ import annotations
 
+import logging
 import threading
+import time
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
+
+log = logging.getLogger("sungate.devices")
+
+TROUBLE_REPEAT_S = 60.0  # host seconds between two warnings of one lasting trouble
 
 
 @dataclass(slots=True)
@@ -30,7 +43,46 @@ class DeviceCounters:
     connected: bool = False
     gaps: list[Gap] = field(default_factory=list)
     extra: dict[str, Any] = field(default_factory=dict)
+    monotonic: Callable[[], float] = field(default=time.monotonic, repr=False)
     _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
+    _trouble_since: float | None = field(default=None, repr=False)
+    _trouble_said: float = field(default=0.0, repr=False)
+    _trouble_times: int = field(default=0, repr=False)
+
+    def trouble(self, reason: str) -> None:
+        """The device cannot be used now (``reason`` names where and why): warn at once,
+        then at most every :data:`TROUBLE_REPEAT_S` while it lasts."""
+        now = self.monotonic()
+        if self._trouble_since is None:
+            self._trouble_since, self._trouble_said, self._trouble_times = now, now, 1
+            log.warning("%s: %s", self.device, reason)
+            return
+        self._trouble_times += 1
+        if now - self._trouble_said >= TROUBLE_REPEAT_S:
+            self._trouble_said = now
+            log.warning("%s: %s (for %.0f s now, %d times)", self.device, reason,
+                        now - self._trouble_since, self._trouble_times)
+
+    def fine(self, what: str = "recovered") -> None:
+        """The device works (again): one line when it had been in trouble."""
+        if self._trouble_since is None:
+            return
+        log.warning("%s: %s after %.1f s", self.device, what,
+                    self.monotonic() - self._trouble_since)
+        self._trouble_since = None
+
+    def stall(self, reason: str) -> None:
+        """Open but silent: flagged in health, counted once per stall, reported."""
+        if not self.extra.get("stalled"):
+            self.extra["stalled"] = True  # visible in /gateway/health
+            self.error("stall")
+        self.trouble(reason)
+
+    def unstall(self) -> None:
+        """Data again after a stall."""
+        if self.extra.get("stalled"):
+            self.extra["stalled"] = False
+            self.fine("data again")
 
     def error(self, kind: str, n: int = 1) -> None:
         """Count ``n`` errors of ``kind``."""

@@ -57,7 +57,8 @@ log = logging.getLogger(__name__)
 
 Publish = Callable[[Record], None]
 PublishMany = Callable[[Sequence[Record]], None]
-#: The WS22 halts motor control this long after the last drive command (spec §1.6).
+#: The WS22 halts motor control this long after the last drive command
+#: (docs/devices/can.md, "WaveSculptor22: drive commands and watchdog").
 LINK_ERRORS = (can.CanError, OSError)
 #: Interfaces whose ``msg.timestamp`` is host wall-clock receive time (SocketCAN: the
 #: kernel's; virtual: the sender's; slcan: parse time), so a frame's age can be trusted.
@@ -601,12 +602,12 @@ class MotorCanDriver:
         if last is None:
             self._last_frame_ns = t_ns
             return
-        stalled = (t_ns - last) / 1e9 > self.settings.stall_s
-        if stalled and not self.counters.extra.get("stalled"):
-            self.counters.extra["stalled"] = True
-            self.counters.error("stall")
-        elif not stalled and self.counters.extra.get("stalled"):
-            self.counters.extra["stalled"] = False
+        silent_s = (t_ns - last) / 1e9
+        if silent_s > self.settings.stall_s:
+            self.counters.stall(f"no frame on {self.settings.interface} "
+                                f"{self.settings.channel} for {silent_s:.0f} s")
+        else:
+            self.counters.unstall()
 
     def _connect(self) -> bool:
         try:
@@ -615,10 +616,12 @@ class MotorCanDriver:
             self.counters.disconnected(self.clock.now_ns())
             self.counters.error("open")
             delay = self._backoff.next_delay()
-            log.debug("%s: cannot open %s %s (%s); retry in %.2f s", self.name,
-                      self.settings.interface, self.settings.channel, exc, delay)
+            self.counters.trouble(f"cannot open {self.settings.interface} "
+                                  f"{self.settings.channel}: {exc}")
+            log.debug("%s: retry in %.2f s", self.name, delay)
             self._stop.wait(delay)
             return False
+        self.counters.fine(f"opened {self.settings.interface} {self.settings.channel}")
         self._lost.clear()
         self.bus = bus
         if self.settings.receive == "notifier":

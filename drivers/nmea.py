@@ -22,7 +22,7 @@ from typing import Any
 
 import pynmea2
 
-from drivers.serial_link import Publish, SerialDriver
+from drivers.serial_link import Publish, SerialDriver, stall_after_s
 from gateway.core.clock import Clock
 from gateway.core.errors import ConfigError
 from gateway.core.record import Record
@@ -834,6 +834,7 @@ class NmeaDriver(SerialDriver):
         uere_m: float = DEFAULT_UERE_M,
         time_reference: TimeReference | None = None,
         name: str = "nmea",
+        expected_rate_hz: float = 1.0,
         **kwargs: Any,
     ) -> None:
         super().__init__(name, port, baud, publish, clock, **kwargs)
@@ -841,6 +842,9 @@ class NmeaDriver(SerialDriver):
         self.decoder = NmeaDecoder(strict=strict, uere_m=uere_m,
                                    on_time_reference=self._time_reference)
         self._errors_seen: Counter[str] = Counter()
+        self.stall_s = stall_after_s(expected_rate_hz, clock)
+        self._last_frame_ns: int | None = None  # clock time of the last valid sentence
+        self._frames_seen = 0
 
     @classmethod
     def from_config(cls, cfg: NmeaConfig, publish: Publish, clock: Clock, *,
@@ -855,20 +859,38 @@ class NmeaDriver(SerialDriver):
                 log.warning("gateway clock stepped by %.3f s to GPS time", step / 1e9)
 
         return cls(cfg.port, cfg.baud, publish, clock, strict=cfg.strict_checksum,
-                   time_reference=time_reference, raw=cfg.raw)
+                   time_reference=time_reference, raw=cfg.raw, expected_rate_hz=cfg.rate_hz)
 
     def on_open(self) -> None:
         """A fresh link: whatever was half-received belongs to the old one."""
         self.decoder.reset_stream()
+        self._last_frame_ns = None
 
     def on_bytes(self, data: bytes, t_ns: int) -> None:
         """Feed the decoder; publish the epochs that completed."""
         self._publish_all(self.decoder.feed(data, t_ns))
+        if self.decoder.codec.frames > self._frames_seen:
+            self._frames_seen = self.decoder.codec.frames
+            self._last_frame_ns = t_ns
+            self.counters.unstall()
+        else:
+            self._check_silence(t_ns)
 
     def on_idle(self, t_ns: int) -> None:
         """A quiet read timeout ends the receiver's burst: publish its epoch now."""
         if self.decoder.epochs.open:
             self._publish_all(self.decoder.end_epoch())
+        self._check_silence(t_ns)
+
+    def _check_silence(self, t_ns: int) -> None:
+        """No valid sentence for ``stall_s`` (a line of noise counts as silence)."""
+        if self._last_frame_ns is None:
+            self._last_frame_ns = t_ns
+            return
+        silent_s = (t_ns - self._last_frame_ns) / 1e9
+        if silent_s > self.stall_s:
+            self.counters.stall(f"no valid sentence on {self.port} at {self.baud} baud "
+                                f"for {silent_s:.0f} s")
 
     def on_close(self, t_ns: int) -> None:
         """Drop the torn line, publish the last complete epoch."""

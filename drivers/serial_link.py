@@ -27,6 +27,17 @@ SerialFactory = Callable[..., serial.SerialBase]
 LINK_ERRORS: tuple[type[BaseException], ...] = (serial.SerialException, OSError, ValueError)
 
 
+#: Host seconds of silence that may be scheduling rather than the device (see stall_after_s).
+HOST_PAUSE_S = 0.25
+
+
+def stall_after_s(rate_hz: float, clock: Clock) -> float:
+    """Silence longer than this is a stall: max(1 s, 5 output periods), and at least
+    :data:`HOST_PAUSE_S` of host time on a sped-up clock (at 30x a 33 ms scheduling pause
+    of the emulator or the reader is a second of the clock's time)."""
+    return max(1.0, 5.0 / rate_hz, HOST_PAUSE_S * clock.speedup)
+
+
 def open_serial(port: str, baud: int, timeout_s: float) -> serial.SerialBase:
     """Open ``port`` raw 8N1 at ``baud``, with exclusive access where the OS has it."""
     kwargs: dict[str, object] = {"baudrate": baud, "timeout": timeout_s, "write_timeout": 1.0}
@@ -180,10 +191,12 @@ class SerialDriver:
             self.counters.disconnected(self.clock.now_ns())
             self.counters.error("open")
             delay = self._backoff.next_delay()
-            log.debug("%s: cannot open %s (%s); retry in %.2f s", self.name, self.port, exc, delay)
+            self.counters.trouble(f"cannot open {self.port}: {exc}")
+            log.debug("%s: retry in %.2f s", self.name, delay)
             self._stop.wait(delay)
             return False
         self._backoff.reset()
+        self.counters.fine(f"opened {self.port}")
         log.info("%s: opened %s at %d baud", self.name, self.port, self.baud)
         return True
 

@@ -1,9 +1,9 @@
 """WitMotion WTGAHRS1 GPS/IMU: WIT standard protocol codec, configuration frames, driver.
 
-Facts and their evidence are in shared/spec/wtgahrs1.md. Output packets are 11 bytes
+Facts and their sources are in docs/devices/wtgahrs1.md. Output packets are 11 bytes
 ``55 TYPE payload[8] SUM``; configuration frames are ``FF AA reg valueL valueH``. Packet
 layouts are declared once in :data:`LAYOUTS` and read by both the decoder and the
-encoder. Scalings marked *corrected* in the spec (lon/lat ``dddmm.mmmmm``, GPS yaw /100,
+encoder. Scalings marked *corrected* there (lon/lat ``dddmm.mmmmm``, GPS yaw /100,
 DOP /100) are the ones used here.
 """
 
@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 from typing import Any, Literal
 
 from drivers.frame_buffer import FrameBuffer
-from drivers.serial_link import LINK_ERRORS, SerialDriver
+from drivers.serial_link import LINK_ERRORS, SerialDriver, stall_after_s
 from gateway.core.clock import Clock
 from gateway.core.errors import ConfigError
 from gateway.core.record import Record
@@ -183,7 +183,7 @@ def _codes(fmt: str) -> str:
 
 @dataclass
 class WitDecoder(FrameBuffer):
-    """Bytes in, frames out: the sliding-window framer of wtgahrs1.md §4.
+    """Bytes in, frames out: the sliding-window framer (docs/devices/wtgahrs1.md, "Framer rule").
 
     After a bad header or checksum exactly one byte is dropped and the scan restarts, so
     a good packet right behind garbage is never stepped over. The buffer never holds more
@@ -250,7 +250,8 @@ REG_SAVE, REG_CALSW, REG_RSW, REG_RRATE, REG_BAUD = 0x00, 0x01, 0x02, 0x03, 0x04
 REG_READ, REG_KEY = 0x27, 0x69
 KEY_UNLOCK = 0xB588
 UNLOCK_WINDOW_S = 10.0
-#: ≥100 ms after unlock and between commands satisfies every source (wtgahrs1.md §7).
+#: ≥100 ms after unlock and between commands satisfies every source
+#: (docs/devices/wtgahrs1.md, "Configuration sequence").
 COMMAND_GAP_S = 0.1
 
 RATE_CODES: Mapping[float, int] = {
@@ -264,7 +265,7 @@ BAUD_CODES: Mapping[int, int] = {
     230400: 0x07, 460800: 0x08, 921600: 0x09,
 }
 BAUD_BY_CODE: Mapping[int, int] = {v: k for k, v in BAUD_CODES.items()}
-#: Probe order of wtgahrs1.md §8: the two common defaults first.
+#: Probe order of docs/devices/wtgahrs1.md, "Baud probing": the two common defaults first.
 PROBE_ORDER: tuple[int, ...] = (9600, 115200, 230400, 57600, 38400, 19200, 4800, 460800, 921600)
 
 
@@ -364,10 +365,11 @@ def plan_configuration(
     window_s: float = UNLOCK_WINDOW_S,
     save_at_end: bool = True,
 ) -> list[ConfigStep]:
-    """The paced sequence of wtgahrs1.md §7: unlock, commands ≥ ``gap_s`` apart, save.
+    """The paced sequence: unlock, commands ≥ ``gap_s`` apart, save.
 
     The device re-locks ``window_s`` after an unlock, so a long list gets a fresh
-    unlock before the window (less a safety margin of two gaps) would run out.
+    unlock before the window (less a safety margin of two gaps) would run out
+    (docs/devices/wtgahrs1.md, "Configuration sequence").
     """
     steps = [ConfigStep(unlock(), gap_s, "unlock")]
     since_unlock = gap_s
@@ -427,7 +429,8 @@ class ConfigDecoder:
 
 
 def probe_order(configured: int | None) -> tuple[int, ...]:
-    """Bauds to try: the configured one, then wtgahrs1.md §8's order."""
+    """Bauds to try: the configured one, then the order of docs/devices/wtgahrs1.md,
+    "Baud probing"."""
     order = [configured] if configured else []
     order += [b for b in PROBE_ORDER if b != configured]
     return tuple(order)
@@ -440,10 +443,10 @@ def probe_listen_s(rate_hz: float | None) -> float:
 
 @dataclass
 class BaudJudge:
-    """Acceptance rule of wtgahrs1.md §8: ≥ 3 valid packets of ≥ 2 types, or a 0x5F reply.
+    """Acceptance rule: ≥ 3 valid packets of ≥ 2 types, or a 0x5F reply.
 
     One packet is no proof: at a wrong baud random bytes pass the 8-bit checksum 1 time
-    in 256.
+    in 256 (docs/devices/wtgahrs1.md, "Baud probing").
     """
 
     packets: int = 0
@@ -480,8 +483,9 @@ class Cycle:
 class CycleAssembler:
     """Groups packets into output cycles: a type already in the group starts a new one.
 
-    This keeps working after an RSW change (wtgahrs1.md §5). Register replies (0x5F) are
-    not part of a cycle and are handed back separately by :meth:`add`.
+    This keeps working after an RSW change (docs/devices/wtgahrs1.md, "Output cycle").
+    Register replies (0x5F) are not part of a cycle and are handed back separately by
+    :meth:`add`.
     """
 
     _frames: dict[int, WitFrame] = field(default_factory=dict)
@@ -518,7 +522,8 @@ SpeedUnit = Literal["km/h", "m/s"]
 class RecordOptions:
     """How packets become records: the unverified speed unit and the GPS error model."""
 
-    ground_speed_unit: str = "km/h"  # datasheet unit; UNVERIFIED (wtgahrs1.md §3.4)
+    # datasheet unit; UNVERIFIED (docs/devices/wtgahrs1.md, "Ground speed: unit unverified")
+    ground_speed_unit: str = "km/h"
     uere_m: float = 2.5  # user-equivalent range error for the HDOP-based covariance
     frame_id: str = "gps"
 
@@ -556,7 +561,8 @@ def cycle_records(cycle: Cycle, options: RecordOptions = RecordOptions()) -> lis
 
     if 0x50 in f:
         v = f[0x50].values()
-        # Zone unknown (wtgahrs1.md §3.1): ISO 8601 without designator, never "Z".
+        # Zone unknown (docs/devices/wtgahrs1.md, "0x50 time: zone unknown"): ISO 8601
+        # without designator, never "Z".
         add("/gps/time", {
             "utc": f"{2000 + v['yy']:04d}-{v['mo']:02d}-{v['dd']:02d}T"
                    f"{v['hh']:02d}:{v['mi']:02d}:{v['ss']:02d}.{v['ms']:03d}",
@@ -679,8 +685,6 @@ class Wtgahrs1Settings:
     save: bool = True
 
 
-#: Host seconds of silence that may be scheduling rather than the device (see stall_s).
-HOST_PAUSE_S = 0.25
 
 
 class Wtgahrs1Driver(SerialDriver):
@@ -758,8 +762,7 @@ class Wtgahrs1Driver(SerialDriver):
         if frames:
             self._last_valid_ns = t_ns
             self._noise_bytes = 0
-            if self.counters.extra.get("stalled"):
-                self.counters.extra["stalled"] = False
+            self.counters.unstall()
         else:
             self._noise_bytes += len(data)
             if self._noise_bytes > 256 and self._since_valid_s(t_ns) > self.stall_s \
@@ -783,16 +786,15 @@ class Wtgahrs1Driver(SerialDriver):
             cycle = self.cycles.flush()
             if cycle is not None:
                 self._emit(cycle)
-        if self._since_valid_s(t_ns) > self.stall_s and not self.counters.extra.get("stalled"):
-            self.counters.extra["stalled"] = True  # visible in /gateway/health
-            self.counters.error("stall")
+        silent_s = self._since_valid_s(t_ns)
+        if silent_s > self.stall_s:
+            self.counters.stall(f"no valid packet on {self.port} at {self.baud} baud "
+                                f"for {silent_s:.0f} s")
 
     @property
     def stall_s(self) -> float:
-        """Silence longer than this is a stall: max(1 s, 5 output periods), and at least
-        :data:`HOST_PAUSE_S` of host time on a sped-up clock (at 30x a 33 ms scheduling
-        pause of the emulator or this reader is a second of the clock's time)."""
-        return max(1.0, 5.0 / self.expected_rate_hz, HOST_PAUSE_S * self.clock.speedup)
+        """Silence longer than this is a stall (:func:`drivers.serial_link.stall_after_s`)."""
+        return stall_after_s(self.expected_rate_hz, self.clock)
 
     def _since_valid_s(self, t_ns: int) -> float:
         if self._last_valid_ns is None:

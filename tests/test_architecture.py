@@ -133,19 +133,18 @@ def test_the_foundation_imports_nothing_else_of_the_project():
     assert reached == set()
 
 
-def test_the_import_linter_contracts_hold():
-    exe = shutil.which("lint-imports", path=str(Path(sys.executable).parent))
+def _run_tool(name: str, *args: str) -> None:
+    """Run a test-extra tool of this venv in the checkout; skip when it is not installed."""
+    exe = shutil.which(name, path=str(Path(sys.executable).parent))
     if exe is None:
-        pytest.skip("import-linter is not installed (pip install -e '.[test]')")
-    out = subprocess.run([exe, "--no-cache"], cwd=ROOT, capture_output=True, text=True,
-                         timeout=120)
+        pytest.skip(f"{name} is not installed (pip install -e '.[test]')")
+    out = subprocess.run([exe, *args], cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stdout + out.stderr
+
+
+def test_the_import_linter_contracts_hold():
+    _run_tool("lint-imports", "--no-cache")
 
 
 def test_the_foundation_and_the_drivers_type_check():
-    exe = shutil.which("mypy", path=str(Path(sys.executable).parent))
-    if exe is None:
-        pytest.skip("mypy is not installed (pip install -e '.[test]')")
-    out = subprocess.run([exe, "--no-incremental"], cwd=ROOT, capture_output=True, text=True,
-                         timeout=300)
-    assert out.returncode == 0, out.stdout + out.stderr
+    _run_tool("mypy", "--no-incremental")

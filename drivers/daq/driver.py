@@ -169,10 +169,13 @@ class DaqDriver:
             self.counters.disconnected(self.clock.now_ns())
             self.counters.error("open")
             delay = self._backoff.next_delay()
-            log.debug("%s: cannot start (%s); retry in %.2f s", self.name, exc, delay)
+            self.counters.trouble(f"cannot start {self.settings.backend} "
+                                  f"{self.settings.port or self.settings.device}: {exc}")
+            log.debug("%s: retry in %.2f s", self.name, delay)
             self._stop.wait(delay)
             return False
         self._backoff.reset()
+        self.counters.fine("scanning")
         log.info("%s: %s %s scanning %d channels at %.6g Hz", self.name,
                  self._device.product if self._device else "?", self._device.serial
                  if self._device else "", len(self._scan_list), self._rate_hz)

@@ -66,21 +66,44 @@ def build_parser() -> argparse.ArgumentParser:
         "devices so the whole stack runs without hardware.",
         epilog="Start with 'sungate demo'. Each command has its own --help.",
     )
-    parser.add_argument("-v", "--verbose", action="count", default=0,
-                        help="more log output (-vv for debug)")
+    add_verbosity(parser, default=0)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for name, module, help_text, description in COMMANDS:
-        module.configure_parser(sub.add_parser(name, help=help_text, description=description))
+        child = sub.add_parser(name, help=help_text, description=description)
+        module.configure_parser(child)
+        _verbosity_below(child)
     return parser
+
+
+def _verbosity_below(p: argparse.ArgumentParser) -> None:
+    """The -v/-q flags on ``p`` and every subcommand parser under it, so they work after
+    the subcommand too (`sungate run -v`, `sungate log info -q ...`)."""
+    add_verbosity(p, default=argparse.SUPPRESS)
+    for action in p._actions:  # argparse keeps its subparsers here and nowhere public
+        if isinstance(action, argparse._SubParsersAction):
+            for child in dict.fromkeys(action.choices.values()):
+                _verbosity_below(child)
+
+
+def add_verbosity(p: argparse.ArgumentParser, *, default: object) -> None:
+    """``-v``/``-q``: more or less log output."""
+    p.add_argument("-v", "--verbose", action="count", default=default,
+                   help="more log output (-vv for debug)")
+    p.add_argument("-q", "--quiet", action="count", default=default,
+                   help="less log output (-q: warnings only, -qq: errors only)")
+
+
+def log_level(command: str, verbose: int, quiet: int) -> int:
+    """INFO for the long-running commands, WARNING for the others; -v/-q move it."""
+    base = logging.INFO if command in LONG_RUNNING else logging.WARNING
+    return min(logging.CRITICAL, max(logging.DEBUG, base - 10 * verbose + 10 * quiet))
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``sungate`` console script."""
     parser = build_parser()
     args = parser.parse_args(argv)
-    level = logging.WARNING - 10 * min(args.verbose, 2)
-    if args.command in LONG_RUNNING and not args.verbose:
-        level = logging.INFO
+    level = log_level(args.command, args.verbose, args.quiet)
     logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:
         return int(args.func(args) or 0)

@@ -11,10 +11,12 @@ from gateway.runtime.config import CarConfig
 
 
 def port_overrides(device: str, path: str, *, mock: bool = False) -> dict[str, Any]:
-    """Config overrides that point ``device`` at ``path`` (CAN: an slcan adapter there)."""
+    """Config overrides that point ``device`` at ``path`` (CAN: an slcan adapter there)
+    and read it."""
     if device != "can":
-        return {f"devices.{device}.port": path}
-    out: dict[str, Any] = {"devices.can.interface": "slcan", "devices.can.channel": path}
+        return {f"devices.{device}.port": path, f"devices.{device}.enabled": True}
+    out: dict[str, Any] = {"devices.can.interface": "slcan", "devices.can.channel": path,
+                           "devices.can.enabled": True}
     if mock:  # the emulated adapter needs no settle time after opening
         out["devices.can.sleep_after_open_s"] = 0.0
     return out
@@ -36,9 +38,13 @@ def uplink_overrides(args: argparse.Namespace) -> dict[str, Any]:
     return out
 
 
-def gateway_config(args: argparse.Namespace) -> CarConfig:
-    """The car file of ``-c`` (or the reference car) with the command line's overrides."""
+def gateway_config(args: argparse.Namespace, *, mock: bool = False) -> CarConfig:
+    """The car file of ``-c`` with the command line's overrides. Without a file, a mock run
+    is the reference car (every device emulated) and a real run reads only the devices
+    ``--port`` names: a real car's devices are what its file or command line says."""
     cfg = config.load(args.config)
+    if args.config is None and not mock:
+        cfg = config.without_devices(cfg)
     overrides: dict[str, Any] = {}
     if args.vehicle:
         overrides["vehicle.id"] = args.vehicle
@@ -48,4 +54,6 @@ def gateway_config(args: argparse.Namespace) -> CarConfig:
             raise UsageError(f"--port {item!r}: expected DEVICE=PATH")
         overrides.update(port_overrides(device, path))
     overrides.update(uplink_overrides(args))
+    if getattr(args, "nmea_rate", None):  # the driver expects what the emulator sends
+        overrides["devices.nmea.rate_hz"] = args.nmea_rate
     return config.with_overrides(cfg, **overrides) if overrides else cfg

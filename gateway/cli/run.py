@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import logging
 import tempfile
 import threading
 from pathlib import Path
+from typing import Any
 
 from firmware_mocks.stack import MockStack
 from gateway.cli.arguments import positive_float
@@ -18,11 +20,13 @@ from gateway.core.clock import Clock
 from gateway.runtime import config
 from gateway.runtime.gateway import Gateway
 
+log = logging.getLogger("sungate")
+
 
 def run_gateway(args: argparse.Namespace, *, mock: bool, status_every_s: float | None
                 ) -> tuple[int, Gateway]:
     """Run until ``--duration`` or a signal; exit 1 when the uplink did not ship it all."""
-    cfg = gateway_config(args)
+    cfg = gateway_config(args, mock=mock)
     clock = Clock(args.speedup)
     data_dir = Path(args.data or cfg.logging.data_dir)
     with contextlib.ExitStack() as exits:
@@ -75,9 +79,26 @@ def status_line(gw: Gateway) -> str:
     return "  ".join(parts)
 
 
+def device_summary(health: dict[str, Any]) -> list[str]:
+    """One line per device of a ``/gateway/health`` snapshot: what it delivered and
+    what went wrong (said at exit, so a run on a real car ends with the facts)."""
+    lines = []
+    for name, d in health.get("devices", {}).items():
+        errors = ", ".join(f"{k} {n}" for k, n in sorted(d.get("errors_by_kind", {}).items()))
+        where = d.get("port") or d.get("channel") or ""
+        lines.append(f"{name}{f' ({where})' if where else ''}: {d.get('frames', 0)} frames, "
+                     f"{d.get('records', 0)} records, errors: {errors or 'none'}, "
+                     f"{d.get('reconnects', 0)} reconnects, {d.get('drops', 0)} drops")
+    if not lines:
+        lines.append("no devices: the car file names none ([devices.NAME] tables)")
+    return lines
+
+
 def run(args: argparse.Namespace) -> int:
     """The gateway: read the devices, log to MCAP, until the duration or a signal."""
     code, gw = run_gateway(args, mock=args.mock, status_every_s=None)
+    for line in device_summary(gw.health()):
+        log.info("%s", line)
     for seg in gw.segments:
         print(seg)
     return code

@@ -226,12 +226,20 @@ def _validate_uplink(u: UplinkConfig, src: str) -> None:
 
 
 def parse(text: str, source: str = "<string>") -> CarConfig:
-    """Parse TOML text into a validated :class:`CarConfig`."""
+    """Parse TOML text into a validated :class:`CarConfig`: what the file does not say
+    keeps its default, except devices, which the file lists (a device it does not name
+    has ``enabled = false``)."""
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{source}: {exc}") from None
     cfg = _build(CarConfig, data, "", source)
+    # The file means what it says: a device it does not name is not read (the reference
+    # car's full set is the built-in default, for --mock and the demo).
+    named = data.get("devices", {})
+    off = {f.name: dataclasses.replace(getattr(cfg.devices, f.name), enabled=False)
+           for f in dataclasses.fields(cfg.devices) if f.name not in named}
+    cfg = dataclasses.replace(cfg, devices=dataclasses.replace(cfg.devices, **off))
     return _validate(dataclasses.replace(cfg, source=source, text=text))
 
 
@@ -250,6 +258,13 @@ def load(path: str | Path | None) -> CarConfig:
 def default() -> CarConfig:
     """The reference car of the paper, on the default device paths."""
     return _validate(CarConfig())
+
+
+def without_devices(cfg: CarConfig) -> CarConfig:
+    """``cfg`` with every device off (each keeps its settings, for overrides to enable)."""
+    off = {f.name: dataclasses.replace(getattr(cfg.devices, f.name), enabled=False)
+           for f in dataclasses.fields(cfg.devices)}
+    return dataclasses.replace(cfg, devices=dataclasses.replace(cfg.devices, **off))
 
 
 def with_overrides(cfg: CarConfig, **changes: Any) -> CarConfig:

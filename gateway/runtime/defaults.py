@@ -55,6 +55,27 @@ def field_comments(cls: type) -> dict[str, str]:
     return out
 
 
+def leaf_keys(obj: Any, path: str = "") -> list[tuple[str, type, str]]:
+    """(dotted key, owning class, field name) of every key of the car file under ``obj``
+    (tables of their owner's own keys, such as ``[devices.daq.channels]``, count as one)."""
+    out: list[tuple[str, type, str]] = []
+    for f in dataclasses.fields(obj):
+        if f.name in ("source", "text"):
+            continue
+        value = getattr(obj, f.name)
+        key = f"{path}.{f.name}" if path else f.name
+        if _is_table(value):
+            out += leaf_keys(value, key)
+        else:
+            out.append((key, type(obj), f.name))
+    return out
+
+
+def _is_table(value: Any) -> bool:
+    """A nested config table (not a table its owner parses itself)."""
+    return dataclasses.is_dataclass(value) and not isinstance(value, (TableMap, ParamMap))
+
+
 def _value(value: Any, *, hexadecimal: bool = False) -> str | None:
     """``value`` in TOML, or None when TOML cannot spell it (unset)."""
     if value is None:
@@ -90,7 +111,7 @@ def _table(obj: Any, path: str, out: list[str]) -> None:
             continue
         value = getattr(obj, f.name)
         key = f"{path}.{f.name}" if path else f.name
-        if dataclasses.is_dataclass(value) and not isinstance(value, (TableMap, ParamMap)):
+        if _is_table(value):
             sub.append((key, value))
             continue
         note = comments.get(f.name, "")

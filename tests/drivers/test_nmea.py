@@ -141,7 +141,7 @@ def test_fix_positions_match_gpsd_tpv(name: str) -> None:
         worst = max(worst, d)
         checked += 1
     assert checked > 0
-    assert worst <= 1e-9  # TPV is rounded to 9 decimals; nmea.md saw at most 5e-10
+    assert worst <= 1e-9  # TPV is rounded to 9 decimals; the gpsd logs differ by ≤ 5e-10
 
 
 @pytest.mark.parametrize("name", GPSD_LOGS)
@@ -577,6 +577,11 @@ def test_corrupted_log_only_yields_positions_from_intact_lines(name: str,
                                   min_size=1, max_size=30))
     for pos, bit in flips:
         corrupt[pos] ^= 1 << bit
+    # A corruption that leaves a line's XOR checksum right (two flips of one bit in one
+    # line) cannot be told from data by anyone: such a line counts as intact.
+    for line in _sentence_lines(bytes(corrupt)):
+        if _checksum_ok(line):
+            truth.update(_positions(_decode_one(line.decode("ascii"))))
     cuts = st_data.draw(st.lists(st.integers(0, len(clean)), max_size=30))
     decoder = NmeaDecoder(strict=True)
     records = _feed_chunked(decoder, bytes(corrupt), cuts)

@@ -16,8 +16,7 @@ from tests.integration.conftest import cat, wait_for_ports
 pytestmark = pytest.mark.integration
 
 SPEEDUP = "3"
-ONLY_DAQ = "[devices.wtgahrs1]\nenabled = false\n[devices.nmea]\nenabled = false\n" \
-           "[devices.can]\nenabled = false\n"
+ONLY_DAQ = "[devices.daq]\n"  # a car file names the devices the car has
 # The car parked in steady sun with calm air: the plant's values hold still, so the sensor
 # chain can be checked to its quantisation, not to how fast the plant moves.
 PARKED = """

@@ -150,3 +150,32 @@ def test_raw_channel_re_decodes_to_the_same_packets(procs, tmp_path):
     assert stats["errors"] == {} and stats["frames"] > 0
     # Every cycle the driver logged is in the raw bytes (which also hold probing reads).
     assert sum(d["topic"] == "/imu/accel" for d in decoded) >= len(logged)
+
+
+def test_a_car_file_means_what_it_says_and_a_missing_port_is_said(procs, tmp_path):
+    """The first hour on a real car: a file naming only the WTGAHRS1, on a port that does
+    not exist. Only that device is opened; the missing port is a WARNING naming device,
+    port and reason, said once (not at every retry); the exit summary tells the rest."""
+    car = tmp_path / "car.toml"
+    car.write_text('[vehicle]\nid = "car1"\n[devices.wtgahrs1]\nport = "/dev/ttyUSB9"\n')
+    res = procs.run("run", "-c", str(car), "--data", str(tmp_path / "data"),
+                    "--duration", "3", timeout=60)
+    assert res.returncode == 0, res.stderr
+    err = res.stderr
+    warnings = [ln for ln in err.splitlines() if "WARNING" in ln and "cannot open" in ln]
+    assert len(warnings) == 1, err
+    assert "wtgahrs1: cannot open /dev/ttyUSB9" in warnings[0]
+    assert "1 devices" in err
+    assert "wtgahrs1 (/dev/ttyUSB9): 0 frames, 0 records, errors: open " in err
+    for other in ("nmea", "can", "daq"):  # never named, never opened
+        assert f"{other}:" not in err and f"{other} (" not in err, other
+
+
+def test_run_with_ports_only_reads_those_devices(procs, tmp_path):
+    ports = _emulate(procs, tmp_path)
+    res = procs.run("run", "--data", str(tmp_path / "data"), "--vehicle", "car1",
+                    "--port", f"nmea={ports['nmea']}", "--duration", "3", "-v", timeout=60)
+    assert res.returncode == 0, res.stderr
+    assert "1 devices" in res.stderr and "nmea (" in res.stderr
+    topics = Counter(r["topic"] for r in cat(procs, str(tmp_path / "data")))
+    assert topics["/gps/fix"] > 0 and topics["/imu/accel"] == 0

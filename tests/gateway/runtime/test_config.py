@@ -56,3 +56,15 @@ def test_overrides():
     assert cfg.devices.nmea.port == "/dev/pts/9"
     with pytest.raises(ConfigError, match="no configuration key"):
         config.with_overrides(cfg, **{"devices.can.port": "x"})
+
+
+def test_a_car_file_reads_exactly_the_devices_it_names():
+    def enabled(cfg):
+        return [n for n in ("wtgahrs1", "nmea", "can", "daq") if getattr(cfg.devices, n).enabled]
+
+    assert enabled(config.default()) == ["wtgahrs1", "nmea", "can", "daq"]  # --mock, demo
+    assert enabled(config.parse('[vehicle]\nid = "c"\n', "car.toml")) == []
+    cfg = config.parse('[devices.nmea]\nport = "/dev/ttyACM3"\n[devices.can]\n', "car.toml")
+    assert enabled(cfg) == ["nmea", "can"]
+    assert cfg.devices.can.interface == "socketcan"  # an empty table: the defaults
+    assert enabled(config.without_devices(config.default())) == []

@@ -6,30 +6,13 @@ from __future__ import annotations
 import dataclasses
 import tomllib
 from pathlib import Path
-from typing import Any
 
 import pytest
 
 from gateway.cli.app import main
-from gateway.core.tables import ParamMap, TableMap
 from gateway.runtime import config
 from gateway.runtime.config import CarConfig
-from gateway.runtime.defaults import defaults_toml, field_comments
-
-
-def _keys(obj: Any, path: str = "") -> list[tuple[str, type, str]]:
-    """(dotted key, owning class, field name) of every leaf key of the car file."""
-    out = []
-    for f in dataclasses.fields(obj):
-        if f.name in ("source", "text"):
-            continue
-        value = getattr(obj, f.name)
-        key = f"{path}.{f.name}" if path else f.name
-        if dataclasses.is_dataclass(value) and not isinstance(value, (TableMap, ParamMap)):
-            out += _keys(value, key)
-        else:
-            out.append((key, type(obj), f.name))
-    return out
+from gateway.runtime.defaults import defaults_toml, field_comments, leaf_keys
 
 
 def _strip(cfg: CarConfig) -> CarConfig:
@@ -43,13 +26,13 @@ def test_the_defaults_load_to_the_built_in_reference_car():
 
 
 def test_every_key_of_the_car_file_is_explained_in_the_code():
-    missing = [key for key, cls, name in _keys(CarConfig()) if name not in field_comments(cls)]
+    missing = [key for key, cls, name in leaf_keys(CarConfig()) if name not in field_comments(cls)]
     assert missing == []
 
 
 def test_every_key_appears_in_the_defaults():
     text = defaults_toml()
-    for key, _cls, name in _keys(CarConfig()):
+    for key, _cls, name in leaf_keys(CarConfig()):
         assert f"\n{name} = " in text or f"# {name} = (unset)" in text or f"[{key}]" in text, key
 
 
@@ -67,10 +50,11 @@ def test_field_comments_read_inline_and_preceding_comments():
 
 def test_config_check_reports_a_good_file_and_the_first_error(tmp_path: Path, capsys):
     good = tmp_path / "car.toml"
-    good.write_text('[vehicle]\nid = "car7"\n[devices.daq]\nenabled = false\n')
+    good.write_text('[vehicle]\nid = "car7"\n[devices.can]\n[devices.wtgahrs1]\n'
+                    'port = "/dev/ttyUSB9"\n[devices.daq]\nenabled = false\n')
     assert main(["config", "--check", str(good)]) == 0
     out = capsys.readouterr().out
-    assert "car7" in out and "wtgahrs1, nmea, can" in out and "daq" not in out.split(":")[-1]
+    assert out.endswith("ok; vehicle car7, devices: wtgahrs1, can\n")  # the file's own
     bad = tmp_path / "bad.toml"
     bad.write_text('[devices.can]\ncontroller = "tesla"\n')
     assert main(["config", "--check", str(bad)]) == 2
