@@ -37,15 +37,19 @@ from pathlib import Path
 import can
 
 from drivers import lawicel
+from drivers.can_config import CanConfig
 from drivers.can_dbc import IdMap, MotorDecoder, SignalMap
 from drivers.can_frame import CanFrame, to_message
-from drivers.motor_can import CanConfig, MotorCanDriver
+from drivers.motor_can import MotorCanDriver
 from firmware_mocks.trajectory import TrackTrajectory
 from firmware_mocks.wavesculptor22 import Ws22Device
 from gateway.core.bus import Bus
 from gateway.core.clock import Clock
 from gateway.core.record import Record
 from gateway.mcaplog.sink import McapSink
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # bench/'s own helpers
+from thread_cpu import thread_cpu_s
 
 TARGET_FPS = 2000
 BURST_S = 0.002  # frames go out in ~4-frame bursts, as from a USB adapter
@@ -117,26 +121,6 @@ def bench_decode_log(frames: list[CanFrame], tmp: Path, *, batch_frames: int = 0
 def _cpu_s() -> float:
     ru = resource.getrusage(resource.RUSAGE_SELF)
     return ru.ru_utime + ru.ru_stime
-
-
-def thread_cpu_s() -> dict[str, float]:
-    """CPU seconds of each live thread of this process, by thread name (Linux only)."""
-    names = {t.native_id: t.name for t in threading.enumerate()}
-    tick = os.sysconf("SC_CLK_TCK")
-    out: dict[str, float] = {}
-    try:
-        tids = os.listdir("/proc/self/task")
-    except OSError:
-        return out
-    for tid in tids:
-        try:
-            with open(f"/proc/self/task/{tid}/stat") as f:
-                fields = f.read().rsplit(")", 1)[1].split()
-        except OSError:
-            continue
-        name = names.get(int(tid), f"tid {tid}")
-        out[name] = out.get(name, 0.0) + (int(fields[11]) + int(fields[12])) / tick
-    return out
 
 
 def _thread_share(before: dict[str, float], after: dict[str, float], wall: float

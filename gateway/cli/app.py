@@ -11,7 +11,20 @@ import logging
 import sys
 from collections.abc import Sequence
 
-from gateway.cli import bench, cloud, config, decode, demo, emulate, log, report, run, twin
+from gateway.cli import (
+    bench,
+    cloud,
+    config,
+    decode,
+    demo,
+    doctor,
+    emulate,
+    log,
+    report,
+    run,
+    service,
+    twin,
+)
 from gateway.cli.exits import EXIT_FAILURE, EXIT_OK, exit_status
 from gateway.core.errors import SungateError
 
@@ -46,6 +59,17 @@ COMMANDS = (
      "Reads MCAP segments (or folders of them) and writes one self-contained HTML page: "
      "span, distance, energy measured vs twin, device health, plots of speed, power, light, "
      "energy, SOC and the track, and the topics with their rates."),
+    ("doctor", doctor, "find the car's devices and check the car",
+     "Lists the serial ports and asks each what speaks on it (WIT binary at every baud the "
+     "WTGAHRS1 can use, NMEA, the DAQ stream protocol, an slcan adapter) without changing "
+     "any device setting; lists the CAN interfaces; checks the clock against GPS, the data "
+     "disk (free space, write + fsync rate) and a car file (-c); ends with a car TOML of "
+     "what was found on stable /dev/serial/by-id paths."),
+    ("service", service, "install the gateway as a systemd service",
+     "Writes the systemd unit (Type=notify with a watchdog fed only while the log grows, "
+     "Restart=always, a dedicated user in dialout, ProtectSystem=strict with the data "
+     "directory writable, started after the car's devices appear) and udev rules giving "
+     "the car file's USB serial devices stable names; --dry-run prints them."),
     ("config", config, "the car file: every key with its default, or check a file",
      "Prints the annotated default car file (--defaults: every key, its default and what it "
      "means, as TOML that loads to the built-in reference car), or loads a car file and "

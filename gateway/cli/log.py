@@ -25,6 +25,8 @@ from typing import Any, TextIO
 
 from gateway.cli.exits import EXIT_FAILURE, EXIT_OK, fail
 from gateway.cli.paths import BadPath, expand_paths
+from gateway.cli.play import configure_parser as configure_play
+from gateway.cli.play import run_play
 from gateway.core.errors import LogError
 from gateway.core.record import Record
 from gateway.mcaplog.layout import SEGMENT_GLOB
@@ -118,6 +120,16 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     raw.add_argument("--device", required=True, help="device name, e.g. wtgahrs1")
     raw.add_argument("-o", "--output", required=True, type=Path, metavar="FILE")
     raw.set_defaults(func=run_raw)
+
+    play = sub.add_parser(
+        "play", help="replay logs live to Foxglove, with their recorded timing",
+        description="Serves the logged records on a Foxglove WebSocket server (the live "
+        "view of `sungate run --foxglove`) in measurement-time order, with their recorded "
+        "timing scaled by --speed. Open Foxglove, connect to the printed address and "
+        "import the car's layout (its path is printed too).")
+    _add_paths(play)
+    configure_play(play)
+    play.set_defaults(func=_on_files("play")(run_play))
 
 
 def _add_paths(parser: argparse.ArgumentParser) -> None:

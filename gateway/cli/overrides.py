@@ -54,6 +54,8 @@ def gateway_config(args: argparse.Namespace, *, mock: bool = False) -> CarConfig
             raise UsageError(f"--port {item!r}: expected DEVICE=PATH")
         overrides.update(port_overrides(device, path))
     overrides.update(uplink_overrides(args))
+    if getattr(args, "foxglove", None):
+        overrides["live.foxglove"] = args.foxglove
     if getattr(args, "nmea_rate", None):  # the driver expects what the emulator sends
         overrides["devices.nmea.rate_hz"] = args.nmea_rate
     return config.with_overrides(cfg, **overrides) if overrides else cfg

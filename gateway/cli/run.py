@@ -133,4 +133,6 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--cafile", metavar="CA", help="pin the cloud's CA (PEM); implies TLS")
     p.add_argument("--drain-timeout", type=float, metavar="S", help="after stopping, keep "
                    "shipping up to S seconds (default 30); exit 1 if not all was shipped")
+    p.add_argument("--foxglove", metavar="HOST:PORT", help="serve the car live to Foxglove "
+                   "on this address (overrides [live] foxglove; port 0: a free one)")
     p.set_defaults(func=run)

@@ -99,6 +99,13 @@ class UplinkConfig:
 
 
 @dataclass(frozen=True, slots=True)
+class LiveConfig:
+    """The live view on the car: a Foxglove WebSocket server (``sungate run --foxglove``)."""
+
+    foxglove: str = ""  # HOST:PORT to serve the car live to Foxglove on ("" = off)
+
+
+@dataclass(frozen=True, slots=True)
 class MockConfig:
     """The emulated devices used by ``--mock`` and ``sungate demo``."""
 
@@ -134,6 +141,7 @@ class CarConfig:
     health: HealthConfig = field(default_factory=HealthConfig)
     mock: MockConfig = field(default_factory=MockConfig)
     uplink: UplinkConfig = field(default_factory=UplinkConfig)
+    live: LiveConfig = field(default_factory=LiveConfig)
     twin: TwinSection = field(default_factory=TwinSection)
     source: str = "<built-in reference car>"
     text: str = ""
@@ -205,6 +213,11 @@ def _validate(cfg: CarConfig) -> CarConfig:
     cfg.devices.can.check("devices.can", src)
     _validate_uplink(cfg.uplink, src)
     cfg.devices.daq.check("devices.daq", src)
+    if cfg.live.foxglove:
+        host, sep, port = cfg.live.foxglove.rpartition(":")
+        if not sep or not host or not port.isdigit() or not 0 <= int(port) < 65536:
+            raise ConfigError(f"{src}: live.foxglove = {cfg.live.foxglove!r}; expected "
+                              "HOST:PORT")
     return cfg
 
 

@@ -26,6 +26,7 @@ from gateway.mcaplog.sink import McapSink
 from gateway.runtime.commands import CommandHandler
 from gateway.runtime.config import CarConfig
 from gateway.runtime.log_channel import RecordLogHandler
+from gateway.runtime.systemd import Notifier
 from gateway.runtime.twin_sink import TWIN_CAR_METADATA
 
 log = logging.getLogger(__name__)
@@ -87,7 +88,10 @@ class Gateway:
     _log_handler: logging.Handler | None = None
     uplink: Any = None  # gateway.uplink.client.UplinkClient when [uplink] host is set
     twin: Any = None  # gateway.runtime.twin_sink.TwinSink when [twin] is enabled
+    live: Any = None  # gateway.runtime.live_view.FoxgloveSink when [live] foxglove is set
     uplink_shipped: bool | None = None  # after stop: everything confirmed by the cloud?
+    notifier: Notifier = field(default_factory=Notifier)  # systemd, when it runs us
+    _logged_messages: int = -1  # the logger's count at the last watchdog ping
 
     def __post_init__(self) -> None:
         self.vehicle_id = self.vehicle_id or self.config.vehicle.id
@@ -122,6 +126,14 @@ class Gateway:
             self.twin = self._build_twin(twin_model)
         if self.twin is not None:
             self.bus.add_sink(self.twin, topics=self.twin.topics)
+        if self.config.live.foxglove and self.live is None:
+            # imported only by cars that serve a live view (it loads the Foxglove SDK)
+            from gateway.runtime.live_view import FoxgloveSink, parse_address
+
+            host, port = parse_address(self.config.live.foxglove)
+            self.live = FoxgloveSink(host, port, server_name=f"sungate {self.vehicle_id}")
+        if self.live is not None:
+            self.bus.add_sink(self.live, queue_size=self.live.queue_size)
         if self.config.uplink.host and self.uplink is None:
             self.uplink = self._build_uplink()
         if not self.drivers:
@@ -155,6 +167,7 @@ class Gateway:
         self._health_thread.start()
         log.info("gateway %s session %s: %d devices, logging to %s", self.vehicle_id,
                  self.session_id, len(self.drivers), self.session_dir)
+        self.notifier.ready(f"{len(self.drivers)} devices, logging to {self.session_dir}")
 
     def wait(self, duration_s: float | None, stop: threading.Event | None = None) -> None:
         """Run for ``duration_s`` of clock time, or until ``stop`` is set."""
@@ -172,11 +185,12 @@ class Gateway:
 
     def stop(self) -> None:
         """Stop drivers, publish a last health record, drain the bus, seal the log."""
-        for d in self.drivers:
-            d.stop()
-        self._stop.set()
+        self._stop.set()  # no more watchdog pings once systemd hears STOPPING
         if self._health_thread is not None:
             self._health_thread.join(5.0)
+        self.notifier.stopping()
+        for d in self.drivers:
+            d.stop()
         self.publish_health()
         if self._log_handler is not None:
             logging.getLogger().removeHandler(self._log_handler)
@@ -204,6 +218,7 @@ class Gateway:
             "recovered": [r.to_json_obj() for r in self.recovered if r.repaired],
             "uplink": self.uplink.status() if self.uplink else {"configured": False},
             "twin": self.twin.status() if self.twin else {"enabled": False},
+            "live": self.live.status() if self.live else {"enabled": False},
         }
 
     def publish_health(self) -> None:
@@ -284,5 +299,17 @@ class Gateway:
         while not self._stop.wait(interval):
             try:
                 self.publish_health()
+                self._watchdog()
             except Exception:
                 log.exception("health report failed")
+
+    def _watchdog(self) -> None:
+        """Ping systemd's watchdog only while the logger is writing: a gateway whose log
+        stopped growing (or that refuses records) is restarted, not kept alive."""
+        if self.notifier.watchdog_s is None or self.logger is None:
+            return
+        status = self.logger.status()
+        messages = int(status.get("messages", 0))
+        if messages > self._logged_messages and not status.get("refusing"):
+            self.notifier.watchdog()
+        self._logged_messages = messages

@@ -179,3 +179,30 @@ def test_run_with_ports_only_reads_those_devices(procs, tmp_path):
     assert "1 devices" in res.stderr and "nmea (" in res.stderr
     topics = Counter(r["topic"] for r in cat(procs, str(tmp_path / "data")))
     assert topics["/gps/fix"] > 0 and topics["/imu/accel"] == 0
+
+
+def test_under_systemd_the_gateway_says_ready_pings_and_stopping(procs, tmp_path):
+    import os
+    import socket
+    import subprocess
+    import sys
+
+    path = tmp_path / "notify"
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    sock.bind(str(path))
+    sock.settimeout(30.0)
+    env = {**os.environ, "NOTIFY_SOCKET": str(path), "WATCHDOG_USEC": "2000000"}
+    res = subprocess.run([sys.executable, "-m", "gateway.cli", "run", "--mock", "--data",
+                          str(tmp_path / "data"), "--duration", "4"], env=env,
+                         capture_output=True, text=True, timeout=90, check=False)
+    assert res.returncode == 0, res.stderr
+    sock.settimeout(0.5)
+    got = []
+    try:
+        while True:
+            got.append(sock.recv(4096).decode())
+    except TimeoutError:
+        pass
+    sock.close()
+    assert got[0].startswith("READY=1\nSTATUS=4 devices") and got[-1] == "STOPPING=1"
+    assert got.count("WATCHDOG=1") >= 2  # the health loop pinged while the log grew
