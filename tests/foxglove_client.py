@@ -37,7 +37,7 @@ async def _collect(url: str, topics: set[str], want: int, timeout_s: float) -> S
                 break
             try:
                 msg = await ws.receive(timeout=max(0.05, end - time.monotonic()))
-            except asyncio.TimeoutError:
+            except TimeoutError:
                 break
             if msg.type == aiohttp.WSMsgType.TEXT:
                 data = json.loads(msg.data)

@@ -148,3 +148,7 @@ def test_the_import_linter_contracts_hold():
 
 def test_the_foundation_and_the_drivers_type_check():
     _run_tool("mypy", "--no-incremental")
+
+
+def test_ruff_is_clean():
+    _run_tool("ruff", "check", ".")
