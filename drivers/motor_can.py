@@ -19,7 +19,7 @@ import logging
 import math
 import threading
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
 from types import MappingProxyType
 from typing import Any
@@ -675,14 +675,9 @@ def guess_controller(db: Database) -> str:
     return max(scores, key=lambda c: scores[c])
 
 
-def decode_capture(path: str | Path, dbc: str | Path | None = None,
-                   base_address: int | None = None) -> tuple[list[Record], dict[str, Any]]:
-    """Decode a python-can log file (``sungate decode can``): records and stats.
-
-    Without ``dbc`` the built-in WaveSculptor22 DBC is used at ``base_address`` (default
-    0x400; the driver controls stay at 0x500). With ``dbc`` frames are matched by
-    that DBC's own ids unless ``base_address`` moves its lowest 32-id window there.
-    """
+def can_log_format(path: str | Path) -> str:
+    """The python-can log format of ``path`` by its suffix (``.gz`` of a text format too);
+    DecodeError naming the allowed ones."""
     p = Path(path)
     suffixes = [s.lower() for s in p.suffixes]
     fmt = suffixes[-2] if suffixes[-1:] == [".gz"] and len(suffixes) > 1 else (
@@ -692,6 +687,52 @@ def decode_capture(path: str | Path, dbc: str | Path | None = None,
                           f"{', '.join(LOG_SUFFIXES)} (text formats may end in .gz)")
     if not p.is_file():
         raise DecodeError(f"{p}: cannot read: no such file")
+    return fmt
+
+
+def iter_can_log(path: str | Path, extra: dict[str, Any] | None = None
+                 ) -> Iterator[tuple[can.Message, CanFrame]]:
+    """The frames of a python-can log file, with their messages (timestamp, channel).
+
+    A file unreadable at its first frame is a DecodeError; one that breaks later ends the
+    iteration there, noted in ``extra`` (``stopped_at_frame``) and logged.
+    """
+    p = Path(path)
+    fmt = can_log_format(p)
+    if extra is not None:
+        extra["format"] = fmt
+    try:
+        reader = can.LogReader(str(p))
+    except Exception as exc:
+        raise DecodeError(f"{p}: cannot open as {fmt}: {exc}") from None
+    n = 0
+    try:
+        for msg in reader:
+            yield msg, from_message(msg)
+            n += 1
+    except DecodeError:
+        raise
+    except Exception as exc:  # python-can readers stop on the first malformed line
+        if n == 0:
+            raise DecodeError(f"{p}: not a readable {fmt} CAN log at frame 0: {exc}") from None
+        if extra is not None:
+            extra["stopped_at_frame"] = n
+        log.warning("%s: unreadable after frame %d: %s", p, n, exc)
+    finally:
+        stop = getattr(reader, "stop", None)
+        if stop is not None:
+            stop()
+
+
+def decode_capture(path: str | Path, dbc: str | Path | None = None,
+                   base_address: int | None = None) -> tuple[list[Record], dict[str, Any]]:
+    """Decode a python-can log file (``sungate decode can``): records and stats.
+
+    Without ``dbc`` the built-in WaveSculptor22 DBC is used at ``base_address`` (default
+    0x400; the driver controls stay at 0x500). With ``dbc`` frames are matched by
+    that DBC's own ids unless ``base_address`` moves its lowest 32-id window there.
+    """
+    can_log_format(path)  # a bad name or a missing file before the DBC is loaded
     if dbc is None:
         db = load_dbc(builtin_dbc_path("wavesculptor22"))
         mc = WS22_MC_BASE if base_address is None else base_address
@@ -705,29 +746,13 @@ def decode_capture(path: str | Path, dbc: str | Path | None = None,
     smap = SignalMap.build(controller, db, {})
     decoder = MotorDecoder(db, id_map=id_map, signal_map=smap)
     records: list[Record] = []
-    stats_extra: dict[str, Any] = {"format": fmt}
-    try:
-        reader = can.LogReader(str(p))
-    except Exception as exc:
-        raise DecodeError(f"{p}: cannot open as {fmt}: {exc}") from None
-    n = 0
-    try:
-        for msg in reader:
-            frame = from_message(msg)
-            decoder.channel = "" if msg.channel is None else str(msg.channel)
-            t_ns = round(msg.timestamp * 1e9) if msg.timestamp is not None else None
-            records += decoder.decode(frame, t_ns)
-            n += 1
-    except Exception as exc:  # python-can readers stop on the first malformed line
-        if n == 0:
-            raise DecodeError(f"{p}: not a readable {fmt} CAN log at frame 0: {exc}") from None
+    stats_extra: dict[str, Any] = {}
+    for msg, frame in iter_can_log(path, stats_extra):
+        decoder.channel = "" if msg.channel is None else str(msg.channel)
+        t_ns = round(msg.timestamp * 1e9) if msg.timestamp is not None else None
+        records += decoder.decode(frame, t_ns)
+    if "stopped_at_frame" in stats_extra:
         decoder.counters.errors["unreadable"] += 1
-        stats_extra["stopped_at_frame"] = n
-        log.warning("%s: unreadable after frame %d: %s", p, n, exc)
-    finally:
-        stop = getattr(reader, "stop", None)
-        if stop is not None:
-            stop()
     stats = decoder.counters.stats()
     stats.update(stats_extra)
     return records, stats

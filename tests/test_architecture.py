@@ -142,13 +142,18 @@ def _run_tool(name: str, *args: str) -> None:
     assert out.returncode == 0, out.stdout + out.stderr
 
 
+# The tools run as processes (seconds each): make test runs them, make check leaves them
+# to make lint.
+@pytest.mark.integration
 def test_the_import_linter_contracts_hold():
     _run_tool("lint-imports", "--no-cache")
 
 
+@pytest.mark.integration
 def test_the_foundation_and_the_drivers_type_check():
     _run_tool("mypy", "--no-incremental")
 
 
+@pytest.mark.integration
 def test_ruff_is_clean():
     _run_tool("ruff", "check", ".")

@@ -9,14 +9,19 @@ import argparse
 import dataclasses
 import json
 import tempfile
+from collections.abc import Sequence
 from pathlib import Path
 
 from firmware_mocks.faults import Fault, FaultSchedule
 from firmware_mocks.plant import VehiclePlant
+from firmware_mocks.pty_link import PtyPort
+from firmware_mocks.replay import ByteReplay, can_replay
 from firmware_mocks.scenario import load_scenario
+from firmware_mocks.serial_emulator import SerialEmulator
 from firmware_mocks.stack import DEVICES, LIVE_HISTORY_S, MockStack, StackOptions
 from firmware_mocks.wtgahrs1 import FactorySettings
 from gateway.cli.arguments import positive_float
+from gateway.cli.captures import byte_chunks, can_frames, parse_replay
 from gateway.cli.exits import EXIT_OK, UsageError
 from gateway.cli.signals import stop_on_signals
 from gateway.core.clock import Clock
@@ -117,27 +122,69 @@ def write_truth(plant: VehiclePlant, path: Path, at_s: float | None) -> None:
     tmp.replace(path)
 
 
+def replay_emulators(replays: Sequence[tuple[str, Path]], plant: VehiclePlant, clock: Clock,
+                     workdir: Path, *, speed: float = 1.0, loop: bool = False,
+                     bauds: dict[str, int] | None = None) -> dict[str, SerialEmulator]:
+    """The emulators that put captures back on ports (``--replay DEVICE=FILE``)."""
+    out: dict[str, SerialEmulator] = {}
+    for device, path in replays:
+        if device in out:
+            raise UsageError(f"--replay: {device} given twice")
+        port = PtyPort(workdir / device)
+        if device == "can":
+            out[device] = can_replay(can_frames(path), plant, clock, port, speed=speed,
+                                     loop=loop)
+        else:
+            chunks = byte_chunks(device, path, (bauds or {}).get(device))
+            out[device] = ByteReplay(f"replay-{device}", chunks, plant, clock, port,
+                                     speed=speed, loop=loop)
+    return out
+
+
 def run(args: argparse.Namespace) -> int:
-    """Run the plant and the emulators; write their paths; run until killed."""
+    """Run the plant and the emulators (or replays); write their paths; run until killed."""
     cfg = config.load(args.config)
     clock = Clock(args.speedup, epoch=args.epoch)
     workdir = Path(args.dir) if args.dir else Path(tempfile.mkdtemp(prefix="sungate-emu-"))
     plant = mock_plant(args, clock)
-    stack = MockStack(clock, workdir, stack_options(args, cfg), plant=plant)
+    replays = [parse_replay(text) for text in args.replay or []]
+    options = dataclasses.replace(stack_options(args, cfg),
+                                  **{device: False for device, _ in replays})
+    replayed = replay_emulators(replays, plant, clock, workdir, speed=args.replay_speed,
+                                loop=args.loop)
+    stack = MockStack(clock, workdir, options, plant=plant)
     with stop_on_signals() as stop:
         ports = stack.start()
         try:
+            for device, emulator in replayed.items():
+                emulator.start()
+                ports[device] = emulator.port.path
             if args.ports:
-                stack.write_ports(Path(args.ports))
+                tmp = Path(args.ports).with_name(Path(args.ports).name + ".tmp")
+                tmp.write_text(json.dumps(ports, indent=2) + "\n")
+                tmp.replace(args.ports)  # readers never see half a file
             print(json.dumps(ports), flush=True)
             while not stop.wait(0.1):
                 if args.duration is not None and clock.elapsed_s() >= args.duration:
                     break
+                if replayed and not args.loop and not stack.emulators and all(
+                        getattr(e, "finished", False) or _nodes_finished(e)
+                        for e in replayed.values()):
+                    stop.wait(1.0)  # the last bytes reach the reader
+                    break
         finally:
+            for emulator in replayed.values():
+                emulator.stop()
             stack.stop()
             if args.truth:
                 write_truth(plant, Path(args.truth), args.truth_at)
     return EXIT_OK
+
+
+def _nodes_finished(emulator: object) -> bool:
+    """An slcan adapter whose replay node sent everything."""
+    nodes = getattr(emulator, "nodes", ())
+    return bool(nodes) and all(getattr(n, "finished", False) for n in nodes)
 
 
 def configure_parser(p: argparse.ArgumentParser) -> None:
@@ -160,6 +207,16 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
                    "totals (its truth) here")
     p.add_argument("--truth-at", type=positive_float, metavar="S", help="the simulated time "
                    "the --truth totals are taken at (default: the scenario's duration)")
+    p.add_argument("--replay", action="append", metavar="DEVICE=FILE",
+                   help="put a capture on DEVICE's port instead of its emulator, with its "
+                   "recorded timing: a sungate log (its /raw/DEVICE, or /can/raw), a "
+                   "python-can log for can (.log, .asc, .blf, .csv, .trc), or a device's plain "
+                   "bytes (paced at its baud). Repeatable; without --loop the command ends "
+                   "when every replay (and nothing else) is done")
+    p.add_argument("--loop", action="store_true", help="start the replays over at the end")
+    p.add_argument("--speed", dest="replay_speed", type=positive_float, default=1.0,
+                   metavar="X", help="play the captures X times faster than recorded "
+                   "(default 1; --speedup runs the emulated car's clock faster)")
     p.add_argument("--epoch", type=epoch_argument, help=argparse.SUPPRESS)
     add_mock_options(p)
     p.set_defaults(func=run)

@@ -516,8 +516,8 @@ def iter_messages(
     ``topics`` (a fast filter, applied before ``select``) keeps only those topics.
     """
     path = Path(path)
-    scan = _Scan(path, topics=frozenset(topics) if topics is not None else None,
-                 index_records=False)
+    wanted = frozenset(topics) if topics is not None else None
+    scan = _Scan(path, topics=wanted, index_records=False)
     orphans = 0
     if log_time_order:
         source = _ordered(scan)
@@ -528,6 +528,9 @@ def iter_messages(
         channel = scan.defs.channels.get(raw.channel_id)
         if channel is None:
             orphans += 1
+            continue
+        # (the scan skips other topics where it can; log-time order re-reads chunks whole)
+        if wanted is not None and channel.topic not in wanted:
             continue
         if select is not None and not select(channel.topic, raw.log_time, raw.publish_time):
             continue

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from firmware_mocks.pytest_plugin import parse_fault, start_car
+from gateway.cli.pytest_plugin import parse_fault, start_car
 
 pytestmark = pytest.mark.integration
 
@@ -31,7 +31,8 @@ def _examples() -> dict[str, str]:
 
 def test_the_documented_examples_run_as_an_outside_project(tmp_path: Path):
     examples = _examples()
-    assert set(examples) == {"test_imu.py", "test_gps.py", "test_motor.py", "test_daq.py"}
+    assert set(examples) == {"test_imu.py", "test_gps.py", "test_motor.py", "test_daq.py",
+                             "test_replay.py"}
     for name, code in examples.items():
         (tmp_path / name).write_text(code)
     n_tests = sum(code.count("\ndef test_") for code in examples.values())
@@ -54,3 +55,19 @@ def test_a_car_ends_cleanly_and_bad_requests_say_why(tmp_path: Path):
         start_car(tmp_path / "x", devices=["lidar"])
     with pytest.raises(ValueError, match="expected DEVICE:KIND"):
         parse_fault("stall@1+2")
+
+
+def test_the_fixture_replays_a_capture_onto_a_port(sungate_emulators, shared_data):
+    import serial
+
+    capture = shared_data / "nmea" / "bu353s4.log"
+    car = sungate_emulators(devices=["nmea"], replay={"nmea": capture}, replay_speed=20)
+    lines = []
+    with serial.Serial(car.ports["nmea"], 38400, timeout=0.5) as port:
+        while len(lines) < 20:
+            line = port.readline()
+            assert line, "the replay went silent"
+            lines.append(line.strip())
+    recorded = [ln.strip() for ln in capture.read_bytes().splitlines()]
+    start = recorded.index(lines[1])  # the first line may be cut by the open
+    assert lines[1:] == recorded[start:start + len(lines) - 1]

@@ -399,3 +399,10 @@ def test_garbled_summary_is_not_sealed(sealed: Path, tmp_path: Path) -> None:
     info = segment_info(bad)
     assert not info.sealed and "summary CRC mismatch" in (info.torn_reason or "")
     assert info.message_count == 240  # the data section is intact
+
+
+def test_the_topics_filter_holds_in_log_time_order_too(sealed):
+    for order in (False, True):
+        got = {m.topic for m in iter_messages(sealed, log_time_order=order,
+                                              topics=[TOPICS[1]])}
+        assert got == {TOPICS[1]}, order

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import threading
-from collections.abc import Callable, Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -33,6 +33,8 @@ from firmware_mocks.plant import VehiclePlant
 from firmware_mocks.scenario import load_scenario
 from firmware_mocks.stack import DEVICES, LIVE_HISTORY_S, MockStack, StackOptions
 from firmware_mocks.wtgahrs1 import FactorySettings
+from gateway.cli.captures import parse_replay
+from gateway.cli.emulate import replay_emulators
 from gateway.core.clock import Clock
 
 
@@ -92,10 +94,14 @@ Factory = Callable[..., EmulatedCar]
 
 
 def start_car(workdir: Path, *, devices: Iterable[str] = DEVICES, scenario: str | None = None,
-              speedup: float = 1.0, faults: Sequence[str] = (), seed: int = 1,
-              wtgahrs1_baud: int = 115200) -> EmulatedCar:
-    """Start the plant and the chosen emulators on ptys under ``workdir``."""
-    chosen = set(devices)
+              speedup: float = 1.0, faults: Sequence[str] = (), seed: int | None = None,
+              wtgahrs1_baud: int = 115200, replay: Mapping[str, str | Path] | None = None,
+              replay_speed: float = 1.0, loop: bool = False) -> EmulatedCar:
+    """Start the plant and the chosen emulators on ptys under ``workdir``; the devices in
+    ``replay`` ({device: capture}) play that capture instead (see ``sungate emulate
+    --replay``)."""
+    replays = [parse_replay(f"{device}={path}") for device, path in (replay or {}).items()]
+    chosen = set(devices) - {device for device, _ in replays}
     unknown = chosen - set(DEVICES)
     if unknown:
         raise ValueError(f"unknown devices {sorted(unknown)}; devices: {', '.join(DEVICES)}")
@@ -105,24 +111,32 @@ def start_car(workdir: Path, *, devices: Iterable[str] = DEVICES, scenario: str 
         schedules.setdefault(device, []).append(fault)
     clock = Clock(speedup)
     sc = load_scenario(scenario or "paper-track-40kmh")
-    sc = dataclasses.replace(sc, run=dataclasses.replace(sc.run, seed=seed))
+    if seed is not None:  # None: the scenario's own seed
+        sc = dataclasses.replace(sc, run=dataclasses.replace(sc.run, seed=seed))
+    seed = sc.run.seed
     plant = VehiclePlant(sc, start_utc_ns=clock.to_utc_ns(0), history_s=LIVE_HISTORY_S)
     options = StackOptions(
         wtgahrs1="wtgahrs1" in chosen, nmea="nmea" in chosen, can="can" in chosen,
         daq="daq" in chosen, seed=seed, wtgahrs1_factory=FactorySettings(baud=wtgahrs1_baud),
         faults={d: FaultSchedule(tuple(f)) for d, f in schedules.items()})
     stack = MockStack(clock, workdir, options, plant=plant)
-    ports = stack.start()
+    replayed = replay_emulators(replays, plant, clock, workdir, speed=replay_speed, loop=loop)
+    stack.start()
+    for device, emulator in replayed.items():  # the stack stops them with its own
+        emulator.start()
+        stack.emulators[device] = emulator
     can = stack.emulators.get("can")
-    return EmulatedCar(ports, getattr(can, "channel", None), clock, plant, stack)
+    return EmulatedCar(stack.ports(), getattr(can, "channel", None), clock, plant, stack)
 
 
 @pytest.fixture
 def sungate_emulators(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Factory]:
     """A factory of emulated cars: ``sungate_emulators(devices=[...], scenario=...,
-    speedup=1.0, faults=["nmea:corrupt@2+1:0.01"], seed=1, wtgahrs1_baud=115200)`` returns
-    an :class:`EmulatedCar` (``.ports``, ``.can_channel``, ``.truth()``, ``.inject()``).
-    Every car started is stopped when the test ends."""
+    speedup=1.0, faults=["nmea:corrupt@2+1:0.01"], seed=None, wtgahrs1_baud=115200,
+    replay={"nmea": "my_drive.log"}, replay_speed=1.0, loop=False)`` returns an
+    :class:`EmulatedCar` (``.ports``, ``.can_channel``, ``.truth()``, ``.inject()``). A
+    replayed device plays its capture (a sungate log, a python-can log for can, or plain
+    bytes) with the recorded timing. Every car started is stopped when the test ends."""
     cars: list[EmulatedCar] = []
 
     def start(**kwargs: Any) -> EmulatedCar:
