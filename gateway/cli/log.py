@@ -402,6 +402,9 @@ def run_recover(args: argparse.Namespace, files: list[Path]) -> int:
             print(f"{path}: {verb} {rep.kept_bytes} of {rep.original_bytes} bytes, "
                   f"{rep.messages} messages in {rep.chunks} chunks; cut "
                   f"{rep.dropped_tail_bytes} B ({rep.reason})")
+            for c in rep.skipped_chunks:
+                print(f"  left out a corrupt chunk at byte {c.offset} ({c.length} B, "
+                      f"{c.lost_messages} messages): {c.reason}")
     return status
 
 

@@ -326,6 +326,7 @@ class _Scan:
         self.index_records = index_records  # False: MessageIndex records are skipped
         self.defs = _Defs()
         self.tear: Tear | None = None
+        self.skipped: list[Tear] = []  # corrupt chunks stepped over (the file goes on)
         self.footer: Footer | None = None
         self.readable_bytes = 0
         self.size = 0
@@ -392,8 +393,13 @@ class _Scan:
                     messages = _parse_chunk(data, start, self.defs, self.want_messages,
                                             self.topics)
                 except _Corrupt as exc:
-                    self._stop(start, f"bad chunk at byte {start}: {exc}")
-                    return
+                    # Its framing held (the record was read whole): step over it, so the
+                    # intact chunks after it stay readable; its messages are lost.
+                    self.skipped.append(Tear(start, f"bad chunk at byte {start}: {exc}"))
+                    log.warning("%s: skipped a corrupt chunk at byte %d (%s); its messages "
+                                "are lost", self.path, start, exc)
+                    self.readable_bytes = end
+                    continue
                 self.readable_bytes = end
                 yield _Block(start, record.message_start_time, record.message_end_time, messages)
                 continue

@@ -61,6 +61,7 @@ class RepairReport:
     dropped_tail_bytes: int = 0
     reason: str = ""
     final_bytes: int = 0
+    skipped_chunks: list[SkippedChunk] = field(default_factory=list)
 
     def to_json_obj(self) -> dict[str, object]:
         """JSON form for `sungate log recover --json` and health events."""
@@ -68,7 +69,40 @@ class RepairReport:
                 "kept_bytes": self.kept_bytes, "sealed_before": self.sealed_before,
                 "repaired": self.repaired, "messages": self.messages, "chunks": self.chunks,
                 "dropped_tail_bytes": self.dropped_tail_bytes, "reason": self.reason,
-                "final_bytes": self.final_bytes}
+                "final_bytes": self.final_bytes,
+                "skipped_chunks": [c.to_json_obj() for c in self.skipped_chunks]}
+
+
+@dataclass
+class SkippedChunk:
+    """A corrupt chunk stepped over: where, why, and how many messages it held (from its
+    MessageIndex records, when they survived)."""
+
+    offset: int
+    length: int
+    reason: str
+    lost_messages: int = 0
+
+    def to_json_obj(self) -> dict[str, object]:
+        """JSON form."""
+        return {"offset": self.offset, "length": self.length, "reason": self.reason,
+                "lost_messages": self.lost_messages}
+
+
+_DATA_OPCODES = frozenset({Opcode.CHUNK, Opcode.MESSAGE_INDEX, Opcode.SCHEMA, Opcode.CHANNEL,
+                           Opcode.MESSAGE, Opcode.ATTACHMENT, Opcode.METADATA,
+                           Opcode.DATA_END})
+
+
+def _plausible_record_at(f: io.BufferedRandom, pos: int, size: int) -> bool:
+    """A data-section record header at ``pos`` whose length fits the file (or the end)."""
+    if pos == size:
+        return True
+    if size - pos < 9:
+        return False
+    f.seek(pos)
+    opcode, length = _PREFIX.unpack(f.read(9))
+    return opcode in _DATA_OPCODES and length <= size - pos - 9
 
 
 @dataclass
@@ -78,6 +112,7 @@ class _Scan:
     schemas: dict[int, Schema] = field(default_factory=dict)
     channels: dict[int, Channel] = field(default_factory=dict)
     chunk_indexes: list[ChunkIndex] = field(default_factory=list)
+    skipped: list[SkippedChunk] = field(default_factory=list)
     attachment_indexes: list[AttachmentIndex] = field(default_factory=list)
     metadata_indexes: list[MetadataIndex] = field(default_factory=list)
     channel_counts: dict[int, int] = field(default_factory=dict)
@@ -147,6 +182,7 @@ def _scan(f: io.BufferedRandom, size: int) -> _Scan:
         raise LogError(f"{f.name}: not an MCAP file (bad magic at byte 0)")
     pos = len(_MAGIC)
     open_chunk: ChunkIndex | None = None
+    skipped_open: SkippedChunk | None = None  # a skipped chunk whose indexes follow
     while True:
         if size - pos < 9:
             scan.reason = "" if size == pos else f"torn record header at byte {pos}"
@@ -172,6 +208,8 @@ def _scan(f: io.BufferedRandom, size: int) -> _Scan:
                 scan.chunk_indexes.append(open_chunk)
             elif opcode == Opcode.MESSAGE_INDEX:
                 idx = MessageIndex.read(stream)
+                if skipped_open is not None:  # the index of a skipped chunk: what it held
+                    skipped_open.lost_messages += len(idx.records)
                 if open_chunk is not None:
                     open_chunk.message_index_offsets[idx.channel_id] = pos
                     open_chunk.message_index_length = end - (
@@ -201,10 +239,20 @@ def _scan(f: io.BufferedRandom, size: int) -> _Scan:
                 break
             if opcode != Opcode.MESSAGE_INDEX:
                 open_chunk = None if opcode != Opcode.CHUNK else open_chunk
-        except Exception as exc:  # a garbled record ends what can be kept
+                skipped_open = None
+        except Exception as exc:  # a garbled record ends what can be kept...
             if opcode == Opcode.CHUNK and scan.chunk_indexes and \
                     scan.chunk_indexes[-1].chunk_start_offset == pos:
                 scan.chunk_indexes.pop()
+            if opcode == Opcode.CHUNK and _plausible_record_at(f, end, size):
+                # ...unless it is a chunk whose framing held: step over it, unindexed, so
+                # the intact chunks after it stay in the summary (its bytes stay too)
+                scan.skipped.append(SkippedChunk(pos, 9 + length, str(exc)))
+                open_chunk = None
+                skipped_open = scan.skipped[-1]
+                scan.good_end = end
+                pos = end
+                continue
             scan.reason = f"bad record at byte {pos} (opcode 0x{opcode:02x}): {exc}"
             break
         scan.good_end = end
@@ -300,6 +348,10 @@ def repair(path: str | os.PathLike[str], *, protect_bytes: int = 0,
         report.dropped_tail_bytes = size - cut
         report.messages = scan.message_count
         report.chunks = len(scan.chunk_indexes)
+        report.skipped_chunks = list(scan.skipped)
+        for c in scan.skipped:
+            log.warning("%s: corrupt chunk at byte %d (%d bytes, %d messages) left out of "
+                        "the index: %s", p, c.offset, c.length, c.lost_messages, c.reason)
         report.reason = scan.reason or ("summary torn" if scan.data_end is not None else
                                         "no summary")
         if dry_run:

@@ -212,19 +212,43 @@ def test_any_cut_of_any_session_reads_a_prefix(
 # -- garbled ------------------------------------------------------------------------------------
 
 
-def test_corrupt_chunk_stops_there(sealed: Path, tmp_path: Path) -> None:
+def test_a_corrupt_chunk_is_stepped_over_and_the_rest_read(sealed: Path, tmp_path: Path,
+                                                           caplog) -> None:
     data = bytearray(sealed.read_bytes())
     table = chunk_table(sealed)
     with open(sealed, "rb") as f:
         summary = make_reader(f).get_summary()
     starts = sorted(ci.chunk_start_offset for ci in summary.chunk_indexes)
-    third_start = starts[2]
-    data[third_start + 60] ^= 0xFF  # inside the compressed records
+    # chunks 0-2 each define a channel (the first message of each topic); chunk 5 does not
+    bad_start = starts[5]
+    data[bad_start + 60] ^= 0xFF  # inside the compressed records
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(bytes(data))
+    with caplog.at_level(logging.WARNING, logger="gateway.mcaplog.reader"):
+        messages, tears = read_all(bad)
+    expected = [k for i, (_start, keys) in enumerate(table) if i != 5 for k in keys]
+    assert [key(m) for m in messages] == expected  # every intact chunk, before and after
+    assert tears == []
+    assert any(f"corrupt chunk at byte {bad_start}" in r.getMessage() for r in caplog.records)
+
+
+def test_a_corrupt_chunk_that_defined_a_channel_takes_that_channel_with_it(sealed, tmp_path):
+    """The limit of skipping: a channel is defined once, in the chunk of its first message;
+    when that chunk is lost no reader can tell what the later messages of it are."""
+    data = bytearray(sealed.read_bytes())
+    table = chunk_table(sealed)
+    with open(sealed, "rb") as f:
+        summary = make_reader(f).get_summary()
+    starts = sorted(ci.chunk_start_offset for ci in summary.chunk_indexes)
+    data[starts[2] + 60] ^= 0xFF  # the chunk holding the third topic's channel
     bad = tmp_path / "bad.mcap"
     bad.write_bytes(bytes(data))
     messages, tears = read_all(bad)
-    assert [key(m) for m in messages] == table[0][1] + table[1][1]
-    assert tears[0].offset == third_start and "chunk" in tears[0].reason
+    lost_topic = table[2][1][0][0]
+    assert tears == [] and lost_topic not in {m.topic for m in messages}
+    others = [k for i, (_s, keys) in enumerate(table) if i != 2 for k in keys
+              if k[0] != lost_topic]
+    assert [key(m) for m in messages] == others
 
 
 def test_absurd_lengths_stop_cleanly(sealed: Path, tmp_path: Path) -> None:

@@ -102,19 +102,31 @@ def _chunk_middle(path: Path, k: int) -> int:
     return ci.chunk_start_offset + ci.chunk_length // 2
 
 
-def test_corrupt_chunk_is_cut_before(tmp_path):
+def test_a_corrupt_chunk_inside_is_left_out_and_every_intact_chunk_kept(tmp_path):
     sink = _write_session(tmp_path / "d")
     seg = sink.segments[0]
-    flip = _chunk_middle(seg, 5)
+    summary, total = _indexed(seg)
+    chunks = sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset)
+    bad = chunks[5]  # after the chunks that define the channels
     data = bytearray(seg.read_bytes())
-    data[flip] ^= 0x40
+    data[bad.chunk_start_offset + bad.chunk_length // 2] ^= 0x40
     torn = tmp_path / "t.mcap"
-    torn.write_bytes(bytes(data[: len(data) - 300]))  # torn, with a garbled chunk inside
-    report = repair(torn)
-    assert report.kept_bytes < flip
-    assert "bad record" in report.reason
-    _, n = _indexed(torn)
-    assert n == report.messages
+    cut = len(data) - 300
+    torn.write_bytes(bytes(data[:cut]))  # torn, with a garbled chunk inside
+    shipped = bytes(data[:bad.chunk_start_offset + bad.chunk_length + 10])
+    report = repair(torn, protect_bytes=len(shipped))
+    assert report.repaired and torn.read_bytes()[:len(shipped)] == shipped  # not rewritten
+    [skipped] = report.skipped_chunks
+    assert skipped.offset == bad.chunk_start_offset and skipped.length == bad.chunk_length
+    assert skipped.lost_messages > 0 and skipped.reason
+    after, n = _indexed(torn)  # mcap's own indexed reader, CRCs on
+    kept = sorted(c.chunk_start_offset for c in after.chunk_indexes)
+    assert bad.chunk_start_offset not in kept
+    assert [c.chunk_start_offset for c in chunks if c.chunk_start_offset != bad.chunk_start_offset
+            and c.chunk_start_offset + c.chunk_length <= report.kept_bytes] == kept
+    assert n == report.messages and n + skipped.lost_messages <= total
+    assert n > total // 2  # the chunks after the bad one are still there
+    assert report.to_json_obj()["skipped_chunks"][0]["offset"] == bad.chunk_start_offset
 
 
 def test_refuses_to_cut_into_shipped_bytes(tmp_path):
