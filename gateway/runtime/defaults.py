@@ -10,6 +10,7 @@ import io
 import textwrap
 import tokenize
 import typing
+from collections.abc import Iterator
 from typing import Any
 
 from gateway.core.tables import ParamMap, TableMap
@@ -59,16 +60,19 @@ def leaf_keys(obj: Any, path: str = "") -> list[tuple[str, type, str]]:
     """(dotted key, owning class, field name) of every key of the car file under ``obj``
     (tables of their owner's own keys, such as ``[devices.daq.channels]``, count as one)."""
     out: list[tuple[str, type, str]] = []
-    for f in dataclasses.fields(obj):
-        if f.name in ("source", "text"):
-            continue
-        value = getattr(obj, f.name)
-        key = f"{path}.{f.name}" if path else f.name
+    for f, value, key in _entries(obj, path):
         if _is_table(value):
             out += leaf_keys(value, key)
         else:
             out.append((key, type(obj), f.name))
     return out
+
+
+def _entries(obj: Any, path: str) -> Iterator[tuple[dataclasses.Field[Any], Any, str]]:
+    """(field, value, dotted key) of a config table's keys (not the loader's bookkeeping)."""
+    for f in dataclasses.fields(obj):
+        if f.name not in ("source", "text"):
+            yield f, getattr(obj, f.name), f"{path}.{f.name}" if path else f.name
 
 
 def _is_table(value: Any) -> bool:
@@ -106,11 +110,7 @@ def _table(obj: Any, path: str, out: list[str]) -> None:
     comments = field_comments(cls)
     sub: list[tuple[str, Any]] = []
     lines: list[str] = []
-    for f in dataclasses.fields(obj):
-        if f.name in ("source", "text"):
-            continue
-        value = getattr(obj, f.name)
-        key = f"{path}.{f.name}" if path else f.name
+    for f, value, key in _entries(obj, path):
         if _is_table(value):
             sub.append((key, value))
             continue
