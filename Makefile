@@ -19,9 +19,9 @@ demo: $(STAMP)
 test: $(STAMP)
 	$(PY) -m pytest -q -m "not soak"
 
-# The fast loop: unit tests only (no integration, no soak).
+# The fast loop: unit tests only (no integration, no long computations, no soak).
 check: $(STAMP)
-	$(PY) -m pytest -q -m "not soak and not integration"
+	$(PY) -m pytest -q -m "not soak and not integration and not slow"
 
 soak: $(STAMP)
 	$(PY) -m pytest -q -m soak

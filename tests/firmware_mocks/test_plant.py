@@ -52,6 +52,7 @@ def test_paper_run_reproduces_the_measured_energy(paper: VehiclePlant) -> None:
     assert 0.02 < 0.85 - t.soc < 0.05
 
 
+@pytest.mark.slow  # a whole simulated run or many cut points
 @pytest.mark.parametrize("seed", [5, 9])
 def test_paper_energy_does_not_hinge_on_the_seed(seed: int) -> None:
     s = load_scenario("paper-track-40kmh")
@@ -243,6 +244,7 @@ def test_kinematics_agree_with_the_track(paper: VehiclePlant) -> None:
     assert np.all(np.abs(north) <= (400 - 2 * math.pi * 36.8) / 2 + 36.8 + 0.01)
 
 
+@pytest.mark.slow  # a whole simulated run or many cut points
 def test_other_scenarios_differ_plausibly(paper: VehiclePlant) -> None:
     base = paper.totals(1800.0)
     heavy = VehiclePlant(load_scenario("heavy-wide-track")).run()

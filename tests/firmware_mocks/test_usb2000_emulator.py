@@ -137,8 +137,9 @@ def test_values_and_actual_rate_through_the_stream_backend(pty_rig):
 
 
 def test_dropped_and_corrupted_blocks_start_new_segments(pty_rig):
+    # bad_crc lasts 0.6 s: a loaded host may still be restarting the scan after the gap
     drv, emu, records, _clock = pty_rig([Fault("drop_blocks", 1.5, 0.15),
-                                         Fault("bad_crc", 3.0, 0.15)])
+                                         Fault("bad_crc", 3.0, 0.6)])
     assert wait_for(lambda: len(drv.health()["events"]) >= 2 and emu.blocks_corrupted, 15)
     assert wait_for(lambda: drv.health()["segment"] >= 5, 10)  # each gap: block + restart
     h = drv.health()

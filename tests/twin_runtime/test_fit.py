@@ -11,6 +11,7 @@ from twin_runtime.model import TwinModel
 pytest.importorskip("sklearn")
 
 
+@pytest.mark.slow  # a whole simulated run or many cut points
 def test_fit_on_plant_log_and_use_it() -> None:
     records, _, scenario = scenario_records("paper-track-40kmh", 900.0)
     cfg = config_for(scenario)

@@ -104,6 +104,7 @@ SCENARIOS = [("paper-track-40kmh", 1800.0, 1.5), ("heavy-wide-track", 1200.0, 3.
              ("cloudy-windy", 1200.0, 3.0)]
 
 
+@pytest.mark.slow  # a whole simulated run or many cut points
 @pytest.mark.parametrize(("name", "duration_s", "limit_pct"), SCENARIOS)
 def test_shadow_accuracy(name: str, duration_s: float, limit_pct: float) -> None:
     """Issue #8 targets: consumed ≤ 1.5 % (paper) / ≤ 3 % (unseen) after 5 min; solar ≤ 2 %."""
@@ -140,6 +141,7 @@ def test_pack_rescaled_when_first_voltage_is_out_of_range() -> None:
     assert ok.params()["pack_cells_assumed"] is None
 
 
+@pytest.mark.slow  # a whole simulated run or many cut points
 def test_gaps_in_the_accelerometer_stream_fall_back_to_the_speed_derivative() -> None:
     """An interval without an IMU sample takes dv/dt, not the last acceleration held over
     (which is a guess: a sped-up demo's WIT stream arrives in bunches with gaps of up to

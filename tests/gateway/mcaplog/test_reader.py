@@ -141,6 +141,7 @@ def test_torn_info_agrees_with_sealed_info(sealed: Path, tmp_path: Path) -> None
 # -- torn: every cut point ---------------------------------------------------------------------
 
 
+@pytest.mark.slow  # a whole simulated run or many cut points
 def test_every_cut_point_gives_exactly_the_complete_chunks(sealed: Path, tmp_path: Path) -> None:
     data = sealed.read_bytes()
     table = chunk_table(sealed)

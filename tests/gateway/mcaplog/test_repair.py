@@ -51,6 +51,7 @@ def _indexed(path: Path) -> tuple[Any, int]:
     return summary, n
 
 
+@pytest.mark.slow  # a whole simulated run or many cut points
 @pytest.mark.parametrize("compression", ["zstd", "lz4", "none"])
 def test_repair_at_many_cut_points_keeps_every_complete_chunk(tmp_path, compression):
     sink = _write_session(tmp_path / "d", compression=compression)
