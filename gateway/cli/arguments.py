@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from gateway.core.address import parse_host_port
+
 
 def positive_float(text: str) -> float:
     """A number > 0."""
@@ -18,7 +20,7 @@ def positive_float(text: str) -> float:
 
 def host_port(text: str) -> tuple[str, int]:
     """``HOST:PORT`` (IPv6 hosts in brackets)."""
-    host, sep, port = text.rpartition(":")
-    if not sep or not host or not port.isdigit() or not 0 <= int(port) < 65536:
-        raise argparse.ArgumentTypeError(f"expected HOST:PORT, got {text!r}")
-    return host.strip("[]"), int(port)
+    try:
+        return parse_host_port(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None

@@ -6,6 +6,7 @@ import argparse
 from typing import Any
 
 from gateway.cli.exits import UsageError
+from gateway.core.address import parse_host_port
 from gateway.runtime import config
 from gateway.runtime.config import CarConfig
 
@@ -27,10 +28,10 @@ def uplink_overrides(args: argparse.Namespace) -> dict[str, Any]:
     out: dict[str, Any] = {}
     cloud = getattr(args, "cloud", None)
     if cloud:
-        host, sep, port = cloud.rpartition(":")
-        if not sep or not host or not port.isdigit():
-            raise UsageError(f"--cloud {cloud!r}: expected HOST:PORT")
-        out["uplink.host"], out["uplink.port"] = host.strip("[]"), int(port)
+        try:
+            out["uplink.host"], out["uplink.port"] = parse_host_port(cloud)
+        except ValueError:
+            raise UsageError(f"--cloud {cloud!r}: expected HOST:PORT") from None
     for opt, key in (("token", "uplink.token"), ("cafile", "uplink.cafile"),
                      ("drain_timeout", "uplink.drain_timeout_s")):
         if getattr(args, opt, None) is not None:

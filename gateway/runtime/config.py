@@ -21,6 +21,7 @@ from drivers.can_config import CanConfig
 from drivers.daq.config import DaqConfig
 from drivers.nmea import NmeaConfig
 from drivers.wtgahrs1 import Wtgahrs1Config
+from gateway.core.address import parse_host_port
 from gateway.core.errors import ConfigError
 from gateway.core.tables import ParamMap, TableMap, choices
 from gateway.mcaplog.sink import Compression, FsyncPolicy
@@ -214,10 +215,11 @@ def _validate(cfg: CarConfig) -> CarConfig:
     _validate_uplink(cfg.uplink, src)
     cfg.devices.daq.check("devices.daq", src)
     if cfg.live.foxglove:
-        host, sep, port = cfg.live.foxglove.rpartition(":")
-        if not sep or not host or not port.isdigit() or not 0 <= int(port) < 65536:
+        try:
+            parse_host_port(cfg.live.foxglove)
+        except ValueError:
             raise ConfigError(f"{src}: live.foxglove = {cfg.live.foxglove!r}; expected "
-                              "HOST:PORT")
+                              "HOST:PORT") from None
     return cfg
 
 

@@ -21,6 +21,7 @@ from typing import Any
 import foxglove
 
 from gateway.core import topics
+from gateway.core.address import parse_host_port
 from gateway.core.record import Record, dumps_data
 
 log = logging.getLogger(__name__)
@@ -46,11 +47,8 @@ _TF_SCHEMA = {
 
 
 def parse_address(text: str) -> tuple[str, int]:
-    """``HOST:PORT`` of the server (port 0: a free one)."""
-    host, sep, port = text.rpartition(":")
-    if not sep or not host or not port.isdigit() or not 0 <= int(port) < 65536:
-        raise ValueError(f"expected HOST:PORT, got {text!r}")
-    return host.strip("[]"), int(port)
+    """``HOST:PORT`` of the server (port 0: a free one); ValueError when it is not one."""
+    return parse_host_port(text)
 
 
 def frame_transform(t_ns: int, q: dict[str, Any]) -> dict[str, Any]:

@@ -98,7 +98,7 @@ class UplinkSettings:
         return None
 
 
-CommandHandler = Callable[[p.Command], p.CommandResult]
+OnCommand = Callable[[p.Command], p.CommandResult]  # gateway.runtime.commands.CommandHandler
 
 
 def _no_commands(cmd: p.Command) -> p.CommandResult:
@@ -115,7 +115,7 @@ class UplinkClient:
     vehicle_id: str
     live_states: Callable[[], list[SegmentState]] = list
     live_session: str | None = None
-    on_command: CommandHandler = _no_commands
+    on_command: OnCommand = _no_commands
     now_ns: Callable[[], int] = time.time_ns
     boot_id: str = ""
     _status: dict[str, Any] = field(default_factory=dict)
