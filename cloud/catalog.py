@@ -149,6 +149,10 @@ class Catalog:
             "SELECT segment, length FROM segments WHERE vehicle = ? AND complete = 1",
             (vehicle,))}
 
+    def vehicle_known(self, vehicle: str) -> bool:
+        """Has ``vehicle`` ever connected?"""
+        return bool(self._exec("SELECT 1 FROM vehicles WHERE id = ?", (vehicle,)))
+
     def vehicles(self) -> list[dict[str, Any]]:
         """Every vehicle with its online state and totals."""
         rows = self._exec(

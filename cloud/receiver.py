@@ -8,7 +8,11 @@ APPENDs are written and fsynced before the ACK; SEAL is checked against length a
 With a protocol-2 car the APPENDs come through one zstd stream per connection (inflated
 within ``max_frame``) and MCAP chunks as their content (APPEND_CODED, re-created exactly
 or refused with ERROR ``coding``). Queued commands go out on connect and again until
-answered or expired. An optional ``--http`` port serves a small JSON view.
+answered or expired.
+
+Once an APPEND is durable the segment is handed to the decode worker (:mod:`cloud.indexer`,
+off the ACK path); what it stores feeds the live stream and the alerts. ``--http`` serves
+the API (:mod:`cloud.api`) on aiohttp, on this event loop.
 """
 
 from __future__ import annotations
@@ -26,9 +30,19 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import orjson
 import zstandard
+from aiohttp import web
 
+from cloud.alerts import AlertConfig, AlertEvent, OfflineAlerts, default_alerts
+from cloud.api import Api, ApiSettings, lag_bytes
+from cloud.auth import ApiTokens, RateLimit
 from cloud.catalog import Catalog
+from cloud.decode_worker import JobResult
+from cloud.decoded_sqlite import SqliteStore
+from cloud.indexer import Indexer
+from cloud.live import DEFAULT_QUEUE, LiveHub
+from cloud.metrics import Snapshot, VehicleFigures, exposition, registry
 from cloud.storage import LimitError, OffsetError, VehicleStore
 from gateway.core.errors import ConfigError, ProtocolError
 from gateway.uplink import protocol as p
@@ -47,6 +61,8 @@ from gateway.uplink.stream import is_loopback, read_frame
 log = logging.getLogger(__name__)
 
 CATALOG_LAG_S = 1.0  # the catalog notes stored lengths at most this often per connection
+TICK_S = 1.0  # the offline rule and the upkeep run this often
+PRUNE_EVERY_S = 600.0
 
 
 def load_tokens(path: Path) -> dict[str, str]:
@@ -93,6 +109,12 @@ class ReceiverConfig:
     http_port: int = 0
     server_name: str = "sungate-cloud"
     compression: bool = True  # accept the zstd stream and APPEND_CODED (protocol 2)
+    decode: bool = True  # decode what arrives (the API, the live stream, the alerts)
+    alerts: AlertConfig | None = field(default_factory=default_alerts)
+    api_tokens: ApiTokens | None = None  # None: the HTTP port is loopback only
+    http_rate: float = 50.0  # requests/s per caller (bursts of 4x)
+    live_queue: int = DEFAULT_QUEUE  # messages a live client may fall behind before it is dropped
+    decoded_retention_s: float | None = None  # series points older than this are dropped
 
 
 @dataclass
@@ -125,7 +147,18 @@ class Receiver:
     def __init__(self, cfg: ReceiverConfig) -> None:
         self.cfg = cfg
         self.ssl_context()  # refuse plaintext off loopback before touching any state
+        self._check_http()
+        self.data_dir = cfg.data_dir
         self.catalog = Catalog(cfg.data_dir)
+        self.store = SqliteStore(cfg.data_dir)
+        self.hub = LiveHub(cfg.live_queue)
+        self.indexer = Indexer(cfg.data_dir, cfg.alerts, self._decoded, self.hub.watching)
+        active = [(a.event.vehicle, a.event.rule) for a in self.store.active_alerts()]
+        self.offline_alerts = OfflineAlerts(cfg.alerts, active) if cfg.alerts else None
+        self.alerts_raised = 0
+        self._registry = registry(self.snapshot)
+        self._runner: web.AppRunner | None = None
+        self._http_port: int | None = None
         self.policy = CloudPolicy(cfg.tokens, cfg.server_name, cfg.max_frame, cfg.heartbeat_s,
                                   cfg.handshake_timeout_s, cfg.prompt, cfg.compression,
                                   cfg.command_resend_s)
@@ -133,7 +166,6 @@ class Receiver:
         self._locks: dict[str, asyncio.Lock] = {}
         self._stores: dict[str, VehicleStore] = {}
         self._server: asyncio.Server | None = None
-        self._http: asyncio.Server | None = None
         self._tasks: set[asyncio.Task[Any]] = set()
         self.rejections: list[str] = []  # logged reasons, for health and tests
         self.wire_bytes_in = 0  # frames received from cars, as on the wire
@@ -165,16 +197,33 @@ class Receiver:
             ctx.verify_mode = ssl.CERT_OPTIONAL  # a car without a certificate uses its token
         return ctx
 
+    def _check_http(self) -> None:
+        """The API off loopback only with tokens and TLS (tokens never travel in clear)."""
+        cfg = self.cfg
+        if cfg.http_host is None or is_loopback(cfg.http_host):
+            return
+        if cfg.api_tokens is None:
+            raise ConfigError(f"refusing to serve the API on {cfg.http_host} without "
+                              "--api-tokens (without it the HTTP port is loopback only)")
+        if cfg.tls_cert is None:
+            raise ConfigError(f"refusing to serve the API on {cfg.http_host} in plaintext: "
+                              "give --tls-cert and --tls-key")
+
     async def start(self) -> None:
-        """Listen (and serve HTTP when configured)."""
+        """Listen (and serve HTTP when configured); resume decoding where it stopped."""
         ctx = self.ssl_context()
         self.catalog.all_offline()
         self._server = await asyncio.start_server(
             self._handle, self.cfg.host, self.cfg.port, ssl=ctx,
             ssl_handshake_timeout=self.cfg.handshake_timeout_s if ctx else None)
         if self.cfg.http_host is not None:
-            self._http = await asyncio.start_server(self._handle_http, self.cfg.http_host,
-                                                    self.cfg.http_port)
+            await self._start_http(ctx)
+        if self.cfg.decode:
+            n = self.indexer.resume(await asyncio.to_thread(self._undecoded),
+                                    await asyncio.to_thread(self.store.all_progress))
+            if n:
+                log.info("decoding resumes in %d segments", n)
+        self._spawn(self._ticker())
         log.info("cloud receiver on %s:%d (%s), data in %s", self.cfg.host, self.port,
                  "TLS" if ctx else "plaintext, loopback", self.cfg.data_dir)
 
@@ -187,13 +236,33 @@ class Receiver:
     @property
     def http_port(self) -> int | None:
         """The bound HTTP port, when serving HTTP."""
-        return int(self._http.sockets[0].getsockname()[1]) if self._http else None
+        return self._http_port
+
+    async def _start_http(self, ctx: ssl.SSLContext | None) -> None:
+        cfg = self.cfg
+        settings = ApiSettings(cfg.api_tokens, RateLimit(cfg.http_rate, 4 * cfg.http_rate))
+        self._runner = web.AppRunner(Api(self, settings).app(), access_log=None,
+                                     handle_signals=False, shutdown_timeout=2.0)
+        await self._runner.setup()
+        site = web.TCPSite(self._runner, cfg.http_host, cfg.http_port, ssl_context=ctx)
+        await site.start()
+        self._http_port = int(self._runner.addresses[0][1])
+        log.info("cloud API on %s://%s:%d/api/v1/", "https" if ctx else "http",
+                 cfg.http_host, self._http_port)
+
+    def _spawn(self, coro: Any) -> None:
+        task = asyncio.get_running_loop().create_task(coro)
+        self._tasks.add(task)
+        task.add_done_callback(self._tasks.discard)
 
     async def stop(self) -> None:
         """Stop listening and close every connection."""
-        for server in (self._server, self._http):
-            if server is not None:
-                server.close()
+        if self._server is not None:
+            self._server.close()
+        await self.hub.close()
+        if self._runner is not None:
+            with contextlib.suppress(Exception):
+                await self._runner.cleanup()
         for conn in list(self._live.values()):
             with contextlib.suppress(Exception):
                 conn.writer.write(p.encode(p.Error("shutdown", "receiver stopping")))
@@ -202,6 +271,8 @@ class Receiver:
             task.cancel()
         if self._tasks:
             await asyncio.wait(self._tasks, timeout=5)
+        await self.indexer.stop()
+        self.store.close()
         self.catalog.close()
 
     def online(self) -> list[str]:
@@ -378,6 +449,8 @@ class Receiver:
                 conn.catalog_due[msg.segment] = durable
                 if time.monotonic() - conn.catalog_t >= CATALOG_LAG_S:
                     self._note_lengths(conn)
+                if self.cfg.decode:
+                    self.indexer.notify(conn.vehicle, msg.segment, durable)
         await self._send(conn, conn.session.stored(msg.segment, durable).message)
         return True
 
@@ -420,6 +493,8 @@ class Receiver:
                 conn.catalog_due.pop(msg.segment, None)
                 self.catalog.segment_complete(conn.vehicle, msg.segment, msg.length,
                                               msg.sha256)
+                if self.cfg.decode:
+                    self.indexer.notify(conn.vehicle, msg.segment, msg.length)
         if why:
             log.warning("vehicle %s: seal of %s refused: %s", conn.vehicle, msg.segment, why)
         else:
@@ -447,49 +522,95 @@ class Receiver:
         except Exception as exc:
             log.info("command sender for %s stopped: %s", conn.vehicle, exc)
 
-    # -- HTTP ------------------------------------------------------------------------
+    # -- decoding, alerts, the service ------------------------------------------------
 
-    def http_get(self, path: str) -> tuple[int, Any]:
-        """(status, JSON body) of a GET; the routes of ``--http``."""
-        parts = [x for x in path.split("?")[0].split("/") if x]
+    def _undecoded(self) -> list[tuple[str, str, int]]:
+        """Every segment the catalog knows with its durable length (a thread: fsyncs)."""
+        out = []
+        for v in self.catalog.vehicles():
+            store = self._store(v["id"])
+            for seg in self.catalog.segments(v["id"]):
+                with contextlib.suppress(OSError):
+                    out.append((v["id"], seg["segment"], store.length(seg["segment"])))
+        return out
+
+    def _decoded(self, result: JobResult) -> None:
+        """A decode job's records and events: the live stream, the counters."""
+        if result.live:
+            self.hub.publish(result.vehicle, result.live)
+        if result.events:
+            self._alerted(result.events)
+
+    def _alerted(self, events: list[AlertEvent]) -> None:
+        """Alert events (already stored): counted, logged, pushed live."""
+        for e in events:
+            if e.state == "raised":
+                self.alerts_raised += 1
+            log.log(logging.WARNING if e.state == "raised" else logging.INFO,
+                    "alert %s %s: %s", e.state, e.rule, e.message)
+            self.hub.publish(e.vehicle, [("/alerts", orjson.dumps(
+                {"vehicle": e.vehicle, "topic": "/alerts", "t_ns": e.t_ns,
+                 "data": e.to_obj()}))])
+
+    async def _ticker(self) -> None:
+        """The offline rule every second; retention now and then."""
+        last_prune = 0.0
+        while True:
+            await asyncio.sleep(TICK_S)
+            try:
+                if self.offline_alerts is not None:
+                    vehicles = await asyncio.to_thread(self.catalog.vehicles)
+                    online = set(self._live)
+                    events = self.offline_alerts.tick(
+                        {v["id"]: (v["id"] in online, v["last_seen_ns"]) for v in vehicles},
+                        time.time_ns())
+                    if events:
+                        await asyncio.to_thread(self.store.add_events, events)
+                        self._alerted(events)
+                keep = self.cfg.decoded_retention_s
+                if keep and self.cfg.decode and time.monotonic() - last_prune > PRUNE_EVERY_S:
+                    last_prune = time.monotonic()
+                    gone = await self.indexer.prune(time.time_ns() - int(keep * 1e9))
+                    if gone:
+                        log.info("retention: %d series points older than %g s dropped",
+                                 gone, keep)
+            except asyncio.CancelledError:
+                raise
+            except Exception as exc:
+                log.warning("receiver upkeep failed: %s", exc)
+
+    def health(self) -> dict[str, Any]:
+        """Connections, rejections and decoding, for ``/api/v1/health``."""
+        ix = self.indexer
+        return {"online": self.online(), "rejections": self.rejections[-20:],
+                "decode": {"enabled": self.cfg.decode, "backlog_bytes": ix.backlog_bytes,
+                           "jobs": ix.jobs, "records": ix.records,
+                           "failures": ix.failures, "worker_restarts": ix.restarts},
+                "live": {"clients": len(self.hub), "dropped": self.hub.dropped_clients}}
+
+    def snapshot(self) -> Snapshot:
+        """The figures ``/metrics`` shows."""
+        now = time.time_ns()
         online = set(self._live)
-        if parts == ["vehicles"]:
-            vehicles = self.catalog.vehicles()
-            for v in vehicles:
-                v["online"] = v["id"] in online
-            return 200, vehicles
-        if len(parts) == 3 and parts[0] == "vehicles" and p.ID_RE.fullmatch(parts[1]):
-            vehicle = parts[1]
-            if parts[2] == "segments":
-                return 200, {"vehicle": vehicle, "online": vehicle in online,
-                             "segments": self.catalog.segments(vehicle)}
-            if parts[2] == "commands":
-                return 200, {"vehicle": vehicle, "online": vehicle in online,
-                             "commands": [c.to_obj() for c in self.catalog.commands(vehicle)]}
-        if parts == ["health"]:
-            return 200, {"online": sorted(online), "rejections": self.rejections[-20:]}
-        return 404, {"error": f"no such resource {path!r}; try /vehicles, "
-                     "/vehicles/ID/segments, /vehicles/ID/commands, /health"}
+        vehicles = {}
+        counts = self.store.record_counts()
+        for v in self.catalog.vehicles():
+            vid = v["id"]
+            latest_health = self.store.latest(vid).get("/gateway/health")
+            seen = v["last_seen_ns"]
+            vehicles[vid] = VehicleFigures(
+                vid in online, v["bytes"], counts.get(vid, 0),
+                lag_bytes({"/gateway/health": latest_health} if latest_health else {}),
+                0.0 if vid in online else (now - seen) / 1e9 if seen else None)
+        ix = self.indexer
+        return Snapshot(vehicles, len(self._live), len(self.rejections), self.wire_bytes_in,
+                        ix.backlog_bytes, ix.jobs, ix.failures, ix.restarts,
+                        self.alerts_raised, len(self.store.active_alerts()), len(self.hub),
+                        self.hub.dropped_clients, self.hub.messages)
 
-    async def _handle_http(self, reader: asyncio.StreamReader,
-                           writer: asyncio.StreamWriter) -> None:
-        try:
-            head = await asyncio.wait_for(reader.readuntil(b"\r\n\r\n"), 5)
-            method, path, _ = head.split(b"\r\n", 1)[0].decode("latin-1").split(" ", 2)
-            if method != "GET":
-                status, body = 405, {"error": "only GET"}
-            else:
-                status, body = self.http_get(path)
-        except Exception as exc:
-            status, body = 400, {"error": f"bad request: {type(exc).__name__}"}
-        data = json.dumps(body, indent=1).encode()
-        reason = {200: "OK", 400: "Bad Request", 404: "Not Found", 405: "Method Not Allowed"}
-        writer.write(f"HTTP/1.1 {status} {reason.get(status, '')}\r\nContent-Type: "
-                     f"application/json\r\nContent-Length: {len(data)}\r\nConnection: close"
-                     "\r\n\r\n".encode() + data)
-        with contextlib.suppress(Exception):
-            await writer.drain()
-        writer.close()
+    def metrics_text(self) -> bytes:
+        """The Prometheus text exposition."""
+        return exposition(self._registry)
 
 
 class ReceiverThread:

@@ -1,4 +1,5 @@
-"""``sungate cloud serve|send``: run the receiver, queue a command for a vehicle."""
+"""``sungate cloud serve|send|reindex``: run the receiver, queue a command for a vehicle,
+rebuild the decoded store from the MCAP copies."""
 
 from __future__ import annotations
 
@@ -8,7 +9,10 @@ import logging
 from pathlib import Path
 
 from cloud import commands
+from cloud.alerts import default_alerts, load_alerts
+from cloud.auth import load_api_tokens
 from cloud.receiver import ReceiverConfig, load_tokens, serve
+from cloud.reindex import reindex
 from gateway.cli.arguments import host_port
 from gateway.core.errors import ConfigError
 
@@ -29,11 +33,23 @@ def cmd_serve(args: argparse.Namespace) -> int:
         tokens=load_tokens(Path(args.tokens)) if args.tokens else None,
         heartbeat_s=args.heartbeat, handshake_timeout_s=args.handshake_timeout,
         max_vehicle_bytes=int(args.max_vehicle_mb * 2**20) if args.max_vehicle_mb else None,
-        prompt=args.prompt, http_host=http_host, http_port=http_port)
+        prompt=args.prompt, http_host=http_host, http_port=http_port,
+        decode=not args.no_decode,
+        alerts=load_alerts(Path(args.alerts)) if args.alerts else default_alerts(),
+        api_tokens=load_api_tokens(Path(args.api_tokens)) if args.api_tokens else None,
+        http_rate=args.http_rate,
+        decoded_retention_s=args.retention_days * 86400 if args.retention_days else None)
     if cfg.tokens is None:
         log.warning(
             "no --tokens file: any vehicle id is accepted without a token")
     return serve(cfg)
+
+
+def cmd_reindex(args: argparse.Namespace) -> int:
+    """Rebuild the decoded store; print what was decoded as JSON."""
+    alerts = load_alerts(Path(args.alerts)) if args.alerts else default_alerts()
+    print(json.dumps(reindex(Path(args.data), alerts).to_json_obj()))
+    return 0
 
 
 def cmd_send(args: argparse.Namespace) -> int:
@@ -72,8 +88,22 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     s.add_argument("--tokens", metavar="F", help='TOML file: [vehicles] car1 = "s3cret"; '
                    "a vehicle not listed or with the wrong token is refused")
     s.add_argument("--http", type=host_port, metavar="HOST:PORT",
-                   help="serve a JSON API: /vehicles, /vehicles/ID/segments, "
-                   "/vehicles/ID/commands, /health")
+                   help="serve the HTTP API v1 (/api/v1/..., OpenAPI at "
+                   "/api/v1/openapi.json), the live WebSocket and /metrics; loopback only "
+                   "unless --api-tokens and TLS are given")
+    s.add_argument("--api-tokens", metavar="F", help='TOML file: [viewers] name = "token", '
+                   '[operators] name = "token"; sent as Authorization: Bearer TOKEN. '
+                   "Viewers read; operators also send commands")
+    s.add_argument("--alerts", metavar="F", help="alert rules (TOML, docs/ALERTS.md); "
+                   "default: the built-ins (offline > 60 s, device errors rising, "
+                   "uplink lag > 50 MB)")
+    s.add_argument("--retention-days", type=float, metavar="D",
+                   help="drop decoded series points older than D days (default: keep; the "
+                   "MCAP copies are kept either way)")
+    s.add_argument("--http-rate", type=float, default=50.0, metavar="N",
+                   help="API requests per second per caller (bursts of 4N; default 50)")
+    s.add_argument("--no-decode", action="store_true",
+                   help="store the copies only: no decoded store, live stream or alerts")
     s.add_argument("--heartbeat", type=float, default=20.0, metavar="S",
                    help="heartbeat interval announced to the cars (default 20 s)")
     s.add_argument("--handshake-timeout", type=float, default=10.0, metavar="S",
@@ -83,6 +113,14 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     s.add_argument("--prompt", default="", metavar="TEXT",
                    help="the prompt sent to every car on connect")
     s.set_defaults(func=cmd_serve)
+
+    s = sub.add_parser("reindex", help="rebuild the decoded store from the MCAP copies",
+                       description="Clears DIR/.decoded.sqlite3 and decodes every segment "
+                       "under DIR again (the series, latest values and alert events the "
+                       "API serves). Refused while a receiver decodes in DIR.")
+    s.add_argument("--data", required=True, metavar="DIR", help="the receiver's --data")
+    s.add_argument("--alerts", metavar="F", help="the alert rules to evaluate (as serve)")
+    s.set_defaults(func=cmd_reindex)
 
     s = sub.add_parser("send", help="queue a command for a vehicle",
                        description="Queues a command in the receiver's catalog; it is "

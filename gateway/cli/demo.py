@@ -94,7 +94,9 @@ def run_demo(plan: DemoPlan, out: Any = None) -> tuple[int, dict[str, Any]]:
         workdir = Path(exits.enter_context(tempfile.TemporaryDirectory(prefix="sungate-demo-")))
         # The cloud receiver in a process of its own, as it would be: it decompresses and
         # re-creates chunks, and in the gateway's process it would share its GIL.
-        cloud_port = exits.enter_context(_receiver(root / "cloud", workdir))
+        cloud_port, api_port = exits.enter_context(_receiver(root / "cloud", workdir))
+        print(f"cloud API: http://127.0.0.1:{api_port}/api/v1/vehicles (live stream: "
+              f"ws://127.0.0.1:{api_port}/api/v1/live)", file=out, flush=True)
         emulator = exits.enter_context(_emulator(plan, epoch, workdir))
         cfg = config.with_overrides(config.default(), **_demo_overrides(
             emulator.ports, cloud_port, plan.speedup, load_scenario(plan.scenario)))
@@ -171,22 +173,24 @@ class _EmulatorProcess:
 
 
 @contextlib.contextmanager
-def _receiver(data: Path, workdir: Path) -> Iterator[int]:
-    """``sungate cloud serve`` on 127.0.0.1 (a free port) for the run; yields its port."""
+def _receiver(data: Path, workdir: Path) -> Iterator[tuple[int, int]]:
+    """``sungate cloud serve`` on 127.0.0.1 (free ports) for the run; yields its uplink and
+    HTTP ports."""
     err = workdir / "cloud.log"
     cmd = [sys.executable, "-m", "gateway.cli", "cloud", "serve", "--listen", "127.0.0.1:0",
-           "--data", str(data), "--heartbeat", "5"]
+           "--data", str(data), "--heartbeat", "5", "--http", "127.0.0.1:0"]
     proc = children.spawn(cmd, stdout=subprocess.PIPE, stderr=err)
     try:
         assert proc.stdout is not None
         line = proc.stdout.readline()  # {"listen": "127.0.0.1:PORT", ...} once listening
         try:
-            port = int(json.loads(line)["listen"].rpartition(":")[2])
+            started = json.loads(line)
+            port, api_port = int(started["listen"].rpartition(":")[2]), int(started["http"])
         except (ValueError, KeyError, TypeError) as exc:
             children.end(proc, 0.0)
             tail = err.read_text(errors="replace").splitlines()[-20:]
             raise DemoError("the cloud receiver did not start:\n" + "\n".join(tail)) from exc
-        yield port
+        yield port, api_port
     finally:
         children.end(proc)
         if proc.stdout is not None:

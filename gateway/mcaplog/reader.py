@@ -731,3 +731,161 @@ def _info_from_scan(path: Path, *, sealed: bool) -> SegmentInfo:
         torn_reason=tear.reason if tear else None,
         orphaned_messages=orphans,
     )
+
+
+# -- following a growing segment ------------------------------------------------------------
+
+
+# The records a follower parses; every other one (indexes, statistics, attachments,
+# metadata, Data End, unknown opcodes) is stepped over by its length, unread.
+_FOLLOWED = frozenset({Opcode.HEADER, Opcode.SCHEMA, Opcode.CHANNEL, Opcode.MESSAGE,
+                       Opcode.CHUNK, Opcode.FOOTER})
+
+
+class SegmentFollower:
+    """Reads a growing segment incrementally: each read returns the messages of the complete
+    records that arrived since the last one (never reading past the limit it is given)."""
+
+    def __init__(self, path: Path, offset: int = 0) -> None:
+        # offset: where an earlier follower stopped (its .offset), 0 = the file's start.
+        if offset < 0:
+            raise ValueError(f"offset must be >= 0, got {offset}")
+        self.path = Path(path)
+        self.offset = offset  # end of the last complete top-level record consumed
+        self.done = False  # the Footer (and the closing magic) was read: sealed
+        self.error: str | None = None  # the bytes at offset can never become a record
+        self.skipped: list[Tear] = []  # corrupt chunks stepped over; their messages are lost
+        self.bad_messages = 0  # not decoded: not a JSON object, not json, no channel
+        self._defs = _Defs()
+        self._primed = offset == 0  # definitions of [0, offset) rebuilt
+
+    def read(self, limit: int) -> list[LogMessage]:
+        """The messages of the complete records in ``[offset, limit)``, in file order;
+        ``offset`` moves past them. A record cut by ``limit`` waits for the next call."""
+        if self.done or self.error is not None:
+            return []
+        try:
+            f, size = _open(self.path)
+        except LogError:
+            if self.path.exists():
+                raise
+            return []  # not created yet
+        with f:
+            bound = min(limit, size)
+            if not self._primed:
+                if bound < self.offset:
+                    return []
+                self._prime(f)
+                if self.done or self.error is not None:
+                    return []
+            out: list[LogMessage] = []
+            self.offset = self._advance(f, self.offset, bound, out)
+        return out
+
+    def _prime(self, f: BinaryIO) -> None:
+        """Rebuild the definitions of ``[0, offset)`` (no messages): a restarted follower."""
+        self._primed = True
+        reached = self._advance(f, 0, self.offset, None)
+        if self.error is None and reached != self.offset:
+            self.error = (f"offset {self.offset} is not the end of a record (the record at "
+                          f"byte {reached} runs past it)")
+
+    def _advance(self, f: BinaryIO, pos: int, bound: int, out: list[LogMessage] | None) -> int:
+        """Consume the complete records in ``[pos, bound)``; returns where it stopped.
+        ``out`` None: definitions only (no messages built, nothing counted)."""
+        if pos == 0:
+            f.seek(0)
+            head = f.read(min(len(MAGIC), max(bound, 0)))
+            if head != MAGIC:
+                if not MAGIC.startswith(head):
+                    self.error = "not an MCAP file (bad magic at byte 0)"
+                return 0
+            pos = len(MAGIC)
+        while bound - pos >= _RECORD_HEAD.size:
+            f.seek(pos)
+            head = f.read(_RECORD_HEAD.size)
+            if len(head) < _RECORD_HEAD.size:  # the file shrank under us
+                break
+            opcode, length = _RECORD_HEAD.unpack(head)
+            self.error = _framing_problem(pos, opcode, length)
+            if self.error is not None:
+                break
+            end = pos + _RECORD_HEAD.size + length
+            after = end + len(MAGIC) if opcode == Opcode.FOOTER else end
+            if after > bound:
+                break  # not all here yet
+            wanted = opcode in _FOLLOWED and (out is not None or opcode != Opcode.MESSAGE)
+            if wanted and not self._take(f, pos, end, length, out):
+                break
+            pos = after
+            if self.done:
+                break
+        return pos
+
+    def _take(self, f: BinaryIO, start: int, end: int, length: int,
+              out: list[LogMessage] | None) -> bool:
+        """Parse the complete record at ``[start, end)`` and use it; False on an error."""
+        f.seek(start)
+        reader = StreamReader(_BoundedFile(f, end, start),  # type: ignore[arg-type]
+                              skip_magic=True, emit_chunks=True, record_size_limit=length)
+        try:
+            record = next(reader.records)
+        except (StopIteration, _Truncated, _Corrupt, *_READ_ERRORS) as exc:
+            self.error = f"unreadable record at byte {start}: {str(exc) or type(exc).__name__}"
+            return False
+        defs = self._defs
+        if isinstance(record, Chunk):
+            try:
+                raws = _parse_chunk(_decompress(record), start, defs, out is not None)
+            except _Corrupt as exc:
+                if out is not None:  # (a restart's definitions pass reports nothing again)
+                    self.skipped.append(Tear(start, f"bad chunk at byte {start}: {exc}"))
+                    log.warning("%s: stepped over a corrupt chunk at byte %d, its messages "
+                                "are lost: %s", self.path, start, exc)
+                return True
+            if out is not None:
+                self._decode_into(raws, out)
+        elif isinstance(record, Message):
+            if out is not None:
+                self._decode_into([_Raw(record.channel_id, record.sequence, record.log_time,
+                                        record.publish_time, record.data, start, 0)], out)
+        elif isinstance(record, Schema):
+            defs.schemas[record.id] = record
+        elif isinstance(record, Channel):
+            defs.channels[record.id] = record
+        elif isinstance(record, Footer):
+            if f.read(len(MAGIC)) != MAGIC:  # the bound let the closing magic in
+                self.error = f"bad closing magic at byte {end}"
+                return False
+            self.done = True
+        return True
+
+    def _decode_into(self, raws: list[_Raw], out: list[LogMessage]) -> None:
+        """Decode ``raws`` onto ``out``; the ones that do not decode are counted."""
+        channels = self._defs.channels
+        bad = 0
+        for raw in raws:
+            channel = channels.get(raw.channel_id)
+            if channel is None:
+                bad += 1
+                continue
+            try:
+                out.append(_decode(self.path, self._defs, channel, raw))
+            except LogError as exc:
+                bad += 1
+                log.debug("%s", exc)
+        if bad:
+            self.bad_messages += bad
+            log.warning("%s: %d messages not decoded (no channel definition, or not a JSON "
+                        "object)", self.path, bad)
+
+
+def _framing_problem(start: int, opcode: int, length: int) -> str | None:
+    """Why a record head at ``start`` can never begin a readable record, or None."""
+    if start == len(MAGIC) and opcode != Opcode.HEADER:
+        return f"expected a Header record at byte {start}, found opcode {opcode:#04x}"
+    if opcode == 0:
+        return f"opcode 0x00 at byte {start} is not a record"
+    if length > MAX_CHUNK_BYTES:
+        return f"the record at byte {start} claims {length} bytes"
+    return None

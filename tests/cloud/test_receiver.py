@@ -238,11 +238,12 @@ def test_http_api(cloud_dir, wires):
         w.send(p.Append(KEY, 0, b"0123456789"))
         assert w.recv_not_ping() == p.Ack(KEY, 10)
         base = f"http://127.0.0.1:{rt.receiver.http_port}"
-        vehicles = json.load(urllib.request.urlopen(f"{base}/vehicles", timeout=5))
+        vehicles = json.load(urllib.request.urlopen(f"{base}/api/v1/vehicles", timeout=5))
         assert vehicles[0]["id"] == VEHICLE and vehicles[0]["online"] is True
-        segs = json.load(urllib.request.urlopen(f"{base}/vehicles/{VEHICLE}/segments",
-                                                timeout=5))
-        assert segs["online"] and segs["segments"][0]["length"] == 10
-        assert segs["segments"][0]["state"] == "caught_up"
+        segs = json.load(urllib.request.urlopen(
+            f"{base}/api/v1/vehicles/{VEHICLE}/segments", timeout=5))
+        seg = segs["sessions"][0]["segments"][0]
+        assert segs["online"] and seg["length"] == 10
+        assert seg["state"] == "caught_up" and seg["key"] == KEY
     finally:
         rt.stop()

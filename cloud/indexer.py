@@ -1,0 +1,174 @@
+"""The receiver's side of decoding: which segments grew, handed to the decode worker in turn.
+
+The ACK path only calls :meth:`Indexer.notify` (a dict update); one task sends the worker
+a job per grown segment, one at a time, and a segment that grows again while its job
+runs is queued once more. A worker that dies (killed, out of memory) is replaced, and
+the new one resumes from the offsets the store committed: nothing is decoded twice and
+nothing is skipped. After a receiver restart the same happens for every segment whose
+durable length is past its decoded offset.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import multiprocessing
+from collections.abc import Callable, Iterable
+from concurrent.futures import Executor, ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
+from pathlib import Path
+from typing import Any
+
+from cloud.alerts import AlertConfig
+from cloud.decode_worker import Job, JobResult, init_worker, prune_job, run_job
+
+log = logging.getLogger(__name__)
+
+Key = tuple[str, str]  # (vehicle, segment)
+RESTART_DELAY_S = 1.0
+
+
+def _context() -> Any:
+    """forkserver: the worker does not inherit the receiver's threads and sockets, and a
+    new worker forks from a warm server (the decode modules preloaded)."""
+    ctx = multiprocessing.get_context("forkserver")
+    ctx.set_forkserver_preload(["cloud.decode_worker"])
+    return ctx
+
+
+class Indexer:
+    """Decode jobs for one data directory; use on the receiver's event loop."""
+
+    def __init__(self, data_dir: Path, alerts: AlertConfig | None,
+                 on_result: Callable[[JobResult], None],
+                 watching: Callable[[str], bool] = lambda vehicle: False) -> None:
+        self.data_dir = Path(data_dir)
+        self.alerts = alerts
+        self.on_result = on_result
+        self.watching = watching
+        self._target: dict[Key, int] = {}  # durable length to decode to
+        self._decoded: dict[Key, int] = {}  # offset decoding reached
+        self._finished: set[Key] = set()  # done or stopped for good
+        self._queue: asyncio.Queue[Key] = asyncio.Queue()
+        self._queued: set[Key] = set()
+        self._pool: Executor | None = None
+        self._task: asyncio.Task[None] | None = None
+        self._running: Key | None = None
+        self.jobs = 0
+        self.records = 0
+        self.decode_s = 0.0
+        self.failures = 0
+        self.restarts = 0
+
+    # -- from the receiver -----------------------------------------------------------
+
+    def notify(self, vehicle: str, segment: str, length: int) -> None:
+        """``segment`` is durable up to ``length``: decode it (soon)."""
+        key = (vehicle, segment)
+        if key in self._finished or length <= self._target.get(key, -1):
+            return
+        self._target[key] = length
+        self._decoded.setdefault(key, 0)
+        if key not in self._queued:
+            self._queued.add(key)
+            self._queue.put_nowait(key)
+        if self._task is None:
+            self._task = asyncio.get_running_loop().create_task(self._run())
+
+    def resume(self, segments: Iterable[tuple[str, str, int]],
+               progress: dict[Key, Any]) -> int:
+        """After a start: queue every (vehicle, segment, durable length) the store has not
+        decoded to its end; how many."""
+        n = 0
+        for vehicle, segment, length in segments:
+            p = progress.get((vehicle, segment))
+            if p is not None and (p.done or p.error):
+                self._finished.add((vehicle, segment))
+                continue
+            offset = p.offset if p is not None else 0
+            if length > offset:
+                self._decoded[(vehicle, segment)] = offset
+                self.notify(vehicle, segment, length)
+                n += 1
+        return n
+
+    @property
+    def idle(self) -> bool:
+        """No job queued or running (everything notified so far is decoded)."""
+        return not self._queued and self._running is None
+
+    @property
+    def backlog_bytes(self) -> int:
+        """Durable bytes not decoded yet."""
+        return sum(max(0, t - self._decoded.get(k, 0)) for k, t in self._target.items()
+                   if k not in self._finished)
+
+    async def prune(self, before_ns: int) -> int:
+        """Retention, run by the worker (it owns the store's writes)."""
+        loop = asyncio.get_running_loop()
+        return int(await loop.run_in_executor(self._executor(), prune_job, before_ns))
+
+    async def stop(self) -> None:
+        """Stop sending jobs; end the worker."""
+        if self._task is not None:
+            self._task.cancel()
+            await asyncio.gather(self._task, return_exceptions=True)
+        if self._pool is not None:
+            pool, self._pool = self._pool, None
+            await asyncio.to_thread(pool.shutdown, wait=True, cancel_futures=True)
+
+    # -- the job loop ----------------------------------------------------------------
+
+    def _executor(self) -> Executor:
+        if self._pool is None:
+            self._pool = ProcessPoolExecutor(1, mp_context=_context(),
+                                             initializer=init_worker,
+                                             initargs=(str(self.data_dir), self.alerts))
+        return self._pool
+
+    async def _run(self) -> None:
+        loop = asyncio.get_running_loop()
+        while True:
+            key = await self._queue.get()
+            self._queued.discard(key)
+            target = self._target[key]
+            job = Job(key[0], key[1], target, self.watching(key[0]))
+            self._running = key
+            try:
+                result = await loop.run_in_executor(self._executor(), run_job, job)
+            except BrokenProcessPool:
+                log.error("the decode worker died; starting another (it resumes from the "
+                          "stored offsets)")
+                self.restarts += 1
+                broken, self._pool = self._pool, None
+                if broken is not None:
+                    broken.shutdown(wait=False, cancel_futures=True)
+                self._requeue(key)
+                await asyncio.sleep(RESTART_DELAY_S)
+                continue
+            except Exception as exc:  # a bug or an unreadable file: not this segment again
+                self.failures += 1
+                log.error("vehicle %s: decoding %s failed: %s", key[0], key[1], exc)
+                self._finished.add(key)
+                continue
+            finally:
+                self._running = None
+            self.jobs += 1
+            self.records += result.records
+            self.decode_s += result.decode_s
+            self._decoded[key] = result.offset
+            if result.done or result.error:
+                self._finished.add(key)
+                self._target.pop(key, None)
+                self._decoded.pop(key, None)
+            elif self._target[key] > target:
+                self._requeue(key)
+            try:
+                self.on_result(result)
+            except Exception:
+                log.exception("handling a decode result failed")
+
+    def _requeue(self, key: Key) -> None:
+        if key not in self._queued:
+            self._queued.add(key)
+            self._queue.put_nowait(key)
