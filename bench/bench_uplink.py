@@ -19,6 +19,10 @@ records as CSV), and against the segment bytes themselves (what an uncompressed 
 ships). Sensor-to-cloud latency: for every message in the cloud's copy, the wall time
 at which the receiver had fsynced the APPEND that completed its chunk minus the
 message's measurement time (MCAP ``publish_time``, same clock: one machine).
+
+``SUNGATE_BENCH_DECODE=0`` runs every receiver here with ``ReceiverConfig(decode=False)``
+(no decode worker); the default ``1`` is the service as shipped (every durable APPEND is
+handed to the decode worker process, whose CPU is not in the receiver's figures).
 """
 
 from __future__ import annotations
@@ -42,6 +46,7 @@ from gateway.mcaplog.sink import SegmentState
 from gateway.uplink.client import UplinkClient, UplinkSettings
 
 VEHICLE = "bench-car"
+DECODE = {"0": False, "1": True}[os.environ.get("SUNGATE_BENCH_DECODE", "1")]
 SESSION = "20261213T200000Z-beef"
 
 
@@ -58,7 +63,7 @@ def catch_up(root: Path, total_mb: int = 256, seg_mb: int = 32) -> float:
                 f.write(block)
         states.append(SegmentState(path, i + 1, path.stat().st_size, True,
                                    hashlib.sha256(path.read_bytes()).hexdigest()))
-    rt = ReceiverThread(ReceiverConfig(root / "cloud")).start()
+    rt = ReceiverThread(ReceiverConfig(root / "cloud", decode=DECODE)).start()
     client = UplinkClient(UplinkSettings("127.0.0.1", rt.port, window_bytes=16 << 20),
                           root / "car", VEHICLE, live_states=lambda: states,
                           live_session=SESSION)
@@ -84,7 +89,7 @@ def catch_up_mcap(root: Path, segment: Path, total_mb: int = 64) -> tuple[float,
         path = session / f"seg-{i + 1:06d}.mcap"
         path.write_bytes(blob)
         states.append(SegmentState(path, i + 1, len(blob), True, digest))
-    rt = ReceiverThread(ReceiverConfig(root / "cloud-mcap")).start()
+    rt = ReceiverThread(ReceiverConfig(root / "cloud-mcap", decode=DECODE)).start()
     client = UplinkClient(UplinkSettings("127.0.0.1", rt.port, window_bytes=16 << 20),
                           root / "car-mcap", VEHICLE, live_states=lambda: states,
                           live_session=SESSION)
@@ -107,7 +112,7 @@ def latency(root: Path, pieces: int = 200, piece_bytes: int = 2000) -> list[floa
     path.write_bytes(b"")
     lock = threading.Lock()
     state = [SegmentState(path, 1, 0, False)]
-    rt = ReceiverThread(ReceiverConfig(root / "lat-cloud")).start()
+    rt = ReceiverThread(ReceiverConfig(root / "lat-cloud", decode=DECODE)).start()
     client = UplinkClient(UplinkSettings("127.0.0.1", rt.port), root / "lat", VEHICLE,
                           live_states=lambda: list(state), live_session=SESSION)
     client.start()
@@ -173,7 +178,7 @@ def live_car(root: Path, seconds: float) -> dict[str, object]:
         return durable, written
 
     storage.VehicleStore.append = append  # type: ignore[method-assign]
-    rt = ReceiverThread(ReceiverConfig(root / "live-cloud")).start()
+    rt = ReceiverThread(ReceiverConfig(root / "live-cloud", decode=DECODE)).start()
     try:
         car = root / "live-car"
         proc = subprocess.run(
@@ -214,6 +219,8 @@ def live_car(root: Path, seconds: float) -> dict[str, object]:
 def main() -> None:
     with tempfile.TemporaryDirectory(prefix="sungate-bench-uplink-") as tmp:
         root = Path(tmp)
+        print(f"receiver decoding: {'on' if DECODE else 'off'} (SUNGATE_BENCH_DECODE="
+              f"{int(DECODE)})")
         mbps = catch_up(root)
         print(f"catch-up after an outage (256 MB backlog, fsync per ACK): {mbps:.0f} MB/s")
         lat = sorted(latency(root))
@@ -364,7 +371,7 @@ def cars_per_core(root: Path, n: int = 200, seconds: float = 10.0,
     ready = ctx.Event()
     proc = ctx.Process(target=_cars, args=(port, n, seconds, rate_bytes_s, ready, frames))
     proc.start()
-    rt = ReceiverThread(ReceiverConfig(root / "many", port=port)).start()
+    rt = ReceiverThread(ReceiverConfig(root / "many", port=port, decode=DECODE)).start()
     ready.set()
     time.sleep(1.5)  # connections up
     if frames:  # measure the steady state only: after every car's start-up burst

@@ -35,6 +35,7 @@ log = logging.getLogger(__name__)
 LOCK_NAME = ".decoder.lock"
 IDLE_FOLLOWER_S = 600.0  # a segment not grown for this long gives its follower back
 PR_SET_PDEATHSIG = 1
+LOCK_WAIT_S = 10.0  # a dying worker's last transaction, at most
 
 
 @dataclass(frozen=True, slots=True)
@@ -142,12 +143,21 @@ _decoder: Decoder | None = None
 _lock_file: IO[Any] | None = None
 
 
-def take_lock(data_dir: Path, wait: bool = True) -> IO[Any]:
+def take_lock(data_dir: Path, wait_s: float = 0.0) -> IO[Any]:
     """The data directory's decoder lock (held until the process ends): a worker left by a
-    killed receiver finishes its transaction before a new one reads the progress."""
+    killed receiver finishes its transaction before a new one reads the progress.
+    BlockingIOError when another process still holds it after ``wait_s``."""
     f = open(Path(data_dir) / LOCK_NAME, "a+")  # noqa: SIM115 - held for the process's life
-    fcntl.flock(f.fileno(), fcntl.LOCK_EX | (0 if wait else fcntl.LOCK_NB))
-    return f
+    end = time.monotonic() + wait_s
+    while True:
+        try:
+            fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+            return f
+        except BlockingIOError:
+            if time.monotonic() >= end:
+                f.close()
+                raise
+            time.sleep(0.05)
 
 
 def init_worker(data_dir: str, alerts: AlertConfig | None) -> None:
@@ -157,7 +167,11 @@ def init_worker(data_dir: str, alerts: AlertConfig | None) -> None:
         with contextlib.suppress(OSError, AttributeError):
             ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the receiver ends the worker itself
-    _lock_file = take_lock(Path(data_dir))
+    try:
+        _lock_file = take_lock(Path(data_dir), LOCK_WAIT_S)
+    except BlockingIOError:
+        raise RuntimeError(f"{data_dir}: another process decodes here (a second receiver "
+                           "on the same --data?)") from None
     _decoder = Decoder(Path(data_dir), alerts)
     log.debug("decode worker %d for %s", os.getpid(), data_dir)
 

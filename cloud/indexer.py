@@ -29,11 +29,10 @@ RESTART_DELAY_S = 1.0
 
 
 def _context() -> Any:
-    """forkserver: the worker does not inherit the receiver's threads and sockets, and a
-    new worker forks from a warm server (the decode modules preloaded)."""
-    ctx = multiprocessing.get_context("forkserver")
-    ctx.set_forkserver_preload(["cloud.decode_worker"])
-    return ctx
+    """spawn: the worker inherits none of the receiver's threads and sockets, and it is
+    the receiver's own child, so it dies with it (PDEATHSIG; a forkserver's children
+    outlive a killed receiver and would hold the decoder lock)."""
+    return multiprocessing.get_context("spawn")
 
 
 class Indexer:

@@ -75,7 +75,20 @@ _COMMAND_BODY = {"type": "object", "required": ["kind"], "additionalProperties":
                               'set_config {"key", "value"}; show_prompt {"text"}; '
                               'twin-model {"model_b64", "sha256"}'},
                      "expires_s": {"type": "number", "exclusiveMinimum": 0,
-                                   "maximum": 31536000}}}
+                                   "maximum": 31536000}},
+                 # what each kind's args must hold (cloud.commands.validate)
+                 "anyOf": [
+                     {"properties": {"kind": {"enum": ["ping", "reload_twin"]}}},
+                     {"required": ["args"], "properties": {
+                         "kind": {"const": "set_config"},
+                         "args": {"required": ["key", "value"], "properties": {"key": _STR}}}},
+                     {"required": ["args"], "properties": {
+                         "kind": {"const": "show_prompt"},
+                         "args": {"required": ["text"], "properties": {"text": _STR}}}},
+                     {"required": ["args"], "properties": {
+                         "kind": {"const": "twin-model"},
+                         "args": {"required": ["model_b64", "sha256"],
+                                  "properties": {"model_b64": _STR, "sha256": _STR}}}}]}
 
 
 def _q(name: str, schema: dict[str, Any], required: bool = False, doc: str = ""
@@ -124,7 +137,7 @@ def document() -> dict[str, Any]:
             (400, 404),
             [_ID, _q("topic", _STR, True, "e.g. /power/bus"),
              _q("field", _STR, True, "e.g. power_w; nested fields dotted"),
-             _q("from_ns", int64, doc="inclusive, UTC ns"),
+             _q("from_ns", int64, doc="inclusive, UTC ns; after to_ns is a 400"),
              _q("to_ns", int64, doc="inclusive, UTC ns"),
              _q("max_points", {"type": "integer", "minimum": 1, "maximum": 100000},
                 doc="default 2000")])},

@@ -53,7 +53,7 @@ def reindex(data_dir: Path, alerts: AlertConfig | None) -> ReindexReport:
     if not data_dir.is_dir():
         raise ConfigError(f"{data_dir}: no such directory")
     try:
-        lock = take_lock(data_dir, wait=False)
+        lock = take_lock(data_dir)
     except BlockingIOError:
         raise ConfigError(f"{data_dir}: a receiver is decoding here; stop it first") from None
     report = ReindexReport()

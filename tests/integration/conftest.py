@@ -23,8 +23,8 @@ class Procs:
         self.procs: list[subprocess.Popen[str]] = []
 
     def start(self, *args: str, **kw) -> subprocess.Popen[str]:
-        p = subprocess.Popen([*SUNGATE, *args], stdout=subprocess.PIPE,
-                             stderr=subprocess.PIPE, text=True, **kw)
+        kw.setdefault("stderr", subprocess.PIPE)
+        p = subprocess.Popen([*SUNGATE, *args], stdout=subprocess.PIPE, text=True, **kw)
         self.procs.append(p)
         return p
 
