@@ -88,13 +88,10 @@ async def _listen(port: int, seconds: float, clients: int = 3) -> list[list[dict
 def test_serve_decodes_what_run_ships_and_serves_it_live(procs, tmp_path):
     cloud, car = tmp_path / "cloud", tmp_path / "car"
     _server, port, http = _serve(procs, cloud, tmp_path / "cloud.log")
+    car_proc = procs.start("run", "--mock", "--data", str(car), "--cloud",
+                           f"127.0.0.1:{port}", "--duration", "14", "--drain-timeout", "20")
     deadline = time.monotonic() + 20
-    while True:  # the vehicle appears in the API once it connected
-        car_proc = car_proc if "car_proc" in locals() else procs.start(
-            "run", "--mock", "--data", str(car), "--cloud", f"127.0.0.1:{port}",
-            "--duration", "14", "--drain-timeout", "20")
-        if _get(http, "/api/v1/vehicles"):
-            break
+    while not _get(http, "/api/v1/vehicles"):  # the vehicle appears once it connected
         assert time.monotonic() < deadline, "the car never connected"
         time.sleep(0.2)
     live = asyncio.run(_listen(http, 8.0))
