@@ -63,6 +63,7 @@ class JobResult:
     bad_messages: int = 0
     skipped_chunks: int = 0
     decode_s: float = 0.0
+    worker_pid: int = 0
 
 
 class Decoder:
@@ -125,6 +126,7 @@ class Decoder:
                 {"vehicle": v, "topic": r.topic, "t_ns": r.t_ns, "data": r.data},
                 option=orjson.OPT_NON_STR_KEYS)) for r in records]
         result.decode_s = time.perf_counter() - t0
+        result.worker_pid = os.getpid()
         return result
 
     def _forget_idle(self) -> None:
