@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
+import shutil
+import tempfile
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -21,6 +25,15 @@ KEY = f"{SESSION}/seg-000001.mcap"
 def drive(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Drive]:
     tmp = tmp_path_factory.mktemp("api")
     return tmp / "cloud", shipped_drive(tmp, 120.0)
+
+
+@contextlib.contextmanager
+def fresh_copy(cloud: Path) -> Iterator[Path]:
+    """The shipped copies in a directory of their own, not yet decoded."""
+    with tempfile.TemporaryDirectory() as d:
+        shutil.copytree(cloud, Path(d) / "cloud", ignore=shutil.ignore_patterns(
+            ".decoded*", ".decoder.lock"))
+        yield Path(d) / "cloud"
 
 
 def api(drive: tuple[Path, Drive], fn: Any, **kw: Any) -> Any:
@@ -235,13 +248,8 @@ def test_alerts_raise_and_clear_from_the_decoded_stream(drive):
         metrics = (await (await client.get("/metrics")).read()).decode()
         assert "sungate_alerts_raised_total 1.0" in metrics
 
-    # a data directory of its own: the alert events are stored
-    import shutil
-    import tempfile
-    with tempfile.TemporaryDirectory() as d:
-        shutil.copytree(drive[0], Path(d) / "cloud", ignore=shutil.ignore_patterns(
-            ".decoded*", ".decoder.lock"))
-        with_api(Path(d) / "cloud", go, alerts=cfg)
+    with fresh_copy(drive[0]) as cloud:  # a directory of its own: events are stored
+        with_api(cloud, go, alerts=cfg)
 
 
 def test_live_stream_pushes_decoded_records_and_drops_a_slow_client(drive):
@@ -311,3 +319,23 @@ def test_unknown_routes_and_methods_are_json(drive):
         assert r.status == 405 and "error" in await r.json()
 
     api(drive, go)
+
+
+def test_the_offline_builtin_raises_for_a_car_gone_quiet(drive):
+    cfg = AlertConfig(offline_s=0.5, device_errors=False, lag_mb=None)
+
+    async def go(client, rx):
+        import asyncio
+
+        for _ in range(100):
+            body = await (await client.get("/api/v1/alerts")).json()
+            if body["active"]:
+                break
+            await asyncio.sleep(0.1)
+        (alert,) = body["active"]
+        assert alert["rule"] == "offline" and alert["vehicle"] == VEHICLE
+        (v,) = await (await client.get("/api/v1/vehicles")).json()
+        assert [a["rule"] for a in v["alerts"]] == ["offline"]
+
+    with fresh_copy(drive[0]) as cloud:
+        with_api(cloud, go, alerts=cfg)

@@ -94,8 +94,18 @@ def test_serve_decodes_what_run_ships_and_serves_it_live(procs, tmp_path):
     while not _get(http, "/api/v1/vehicles"):  # the vehicle appears once it connected
         assert time.monotonic() < deadline, "the car never connected"
         time.sleep(0.2)
+    # a command over HTTP reaches the car, whose answer shows up in GET .../commands
+    req = urllib.request.Request(
+        f"http://127.0.0.1:{http}/api/v1/vehicles/{VEHICLE}/commands", method="POST",
+        data=json.dumps({"kind": "show_prompt", "args": {"text": "box this lap"}}).encode(),
+        headers={"Content-Type": "application/json"})
+    with urllib.request.urlopen(req, timeout=10) as r:
+        assert r.status == 202
+        cmd_id = json.load(r)["id"]
     live = asyncio.run(_listen(http, 8.0))
     assert car_proc.wait(90) == 0, car_proc.stderr.read()[-3000:]
+    (cmd,) = _get(http, f"/api/v1/vehicles/{VEHICLE}/commands")["commands"]
+    assert cmd["id"] == cmd_id and cmd["state"] == "answered" and cmd["ok"] is True
     _wait_decoded(http)
 
     messages = _cloud_messages(cloud)
