@@ -60,7 +60,7 @@ class CloudService(Protocol):
         """Connections, rejections, decoding."""
         ...
 
-    def metrics_text(self) -> bytes:
+    async def metrics_text(self) -> bytes:
         """The Prometheus exposition."""
         ...
 
@@ -323,6 +323,11 @@ class Api:
         if not who.may_command:
             raise ApiError(403, f"{who.name} is a viewer: only operators send commands")
         vehicle = await self._known(request.match_info["id"])
+        declared = request.content_length
+        if declared is not None and declared > self.settings.max_body:
+            # refused before reading: a body that never comes must not hold the handler
+            raise ApiError(413, f"body: {declared} bytes declared; at most "
+                           f"{self.settings.max_body}")
         raw = await request.read()
         try:
             body = orjson.loads(raw)
@@ -403,7 +408,7 @@ class Api:
     async def metrics(self, request: web.Request) -> web.Response:
         """Prometheus text exposition."""
         _query(request, set())
-        return web.Response(body=self.service.metrics_text(),
+        return web.Response(body=await self.service.metrics_text(),
                             headers={"Content-Type": METRICS_CONTENT_TYPE})
 
 

@@ -156,7 +156,8 @@ class Receiver:
         active = [(a.event.vehicle, a.event.rule) for a in self.store.active_alerts()]
         self.offline_alerts = OfflineAlerts(cfg.alerts, active) if cfg.alerts else None
         self.alerts_raised = 0
-        self._registry = registry(self.snapshot)
+        self._snapshot = Snapshot()
+        self._registry = registry(lambda: self._snapshot)
         self._runner: web.AppRunner | None = None
         self._http_port: int | None = None
         self.policy = CloudPolicy(cfg.tokens, cfg.server_name, cfg.max_frame, cfg.heartbeat_s,
@@ -213,16 +214,16 @@ class Receiver:
         """Listen (and serve HTTP when configured); resume decoding where it stopped."""
         ctx = self.ssl_context()
         self.catalog.all_offline()
+        if self.cfg.decode:  # before any car connects: the scan has the stores to itself
+            n = self.indexer.resume(await asyncio.to_thread(self._undecoded),
+                                    await asyncio.to_thread(self.store.all_progress))
+            if n:
+                log.info("decoding resumes in %d segments", n)
         self._server = await asyncio.start_server(
             self._handle, self.cfg.host, self.cfg.port, ssl=ctx,
             ssl_handshake_timeout=self.cfg.handshake_timeout_s if ctx else None)
         if self.cfg.http_host is not None:
             await self._start_http(ctx)
-        if self.cfg.decode:
-            n = self.indexer.resume(await asyncio.to_thread(self._undecoded),
-                                    await asyncio.to_thread(self.store.all_progress))
-            if n:
-                log.info("decoding resumes in %d segments", n)
         self._spawn(self._ticker())
         log.info("cloud receiver on %s:%d (%s), data in %s", self.cfg.host, self.port,
                  "TLS" if ctx else "plaintext, loopback", self.cfg.data_dir)
@@ -588,29 +589,32 @@ class Receiver:
                            "failures": ix.failures, "worker_restarts": ix.restarts},
                 "live": {"clients": len(self.hub), "dropped": self.hub.dropped_clients}}
 
-    def snapshot(self) -> Snapshot:
-        """The figures ``/metrics`` shows."""
-        now = time.time_ns()
-        online = set(self._live)
-        vehicles = {}
-        counts = self.store.record_counts()
-        for v in self.catalog.vehicles():
-            vid = v["id"]
-            latest_health = self.store.latest(vid).get("/gateway/health")
-            seen = v["last_seen_ns"]
-            vehicles[vid] = VehicleFigures(
-                vid in online, v["bytes"], counts.get(vid, 0),
-                lag_bytes({"/gateway/health": latest_health} if latest_health else {}),
-                0.0 if vid in online else (now - seen) / 1e9 if seen else None)
-        ix = self.indexer
-        return Snapshot(vehicles, len(self._live), len(self.rejections), self.wire_bytes_in,
-                        ix.backlog_bytes, ix.jobs, ix.failures, ix.restarts,
-                        self.alerts_raised, len(self.store.active_alerts()), len(self.hub),
-                        self.hub.dropped_clients, self.hub.messages)
+    def _stored_figures(self) -> tuple[list[dict[str, Any]], dict[str, int],
+                                       dict[str, int | None], int]:
+        """The catalog's and the store's part of a scrape (a thread: SQLite)."""
+        vehicles = self.catalog.vehicles()
+        lags = {v["id"]: lag_bytes(self.store.latest(v["id"])) for v in vehicles}
+        return vehicles, self.store.record_counts(), lags, len(self.store.active_alerts())
 
-    def metrics_text(self) -> bytes:
-        """The Prometheus text exposition."""
-        return exposition(self._registry)
+    async def metrics_text(self) -> bytes:
+        """The Prometheus text exposition: the loop's figures here, the stored ones read
+        in a thread, so a scrape never blocks the cars."""
+        online = set(self._live)
+        ix = self.indexer
+        snap = Snapshot({}, len(online), len(self.rejections), self.wire_bytes_in,
+                        ix.backlog_bytes, ix.jobs, ix.failures, ix.restarts,
+                        self.alerts_raised, 0, len(self.hub), self.hub.dropped_clients,
+                        self.hub.messages)
+        vehicles, counts, lags, snap.alerts_active = await asyncio.to_thread(
+            self._stored_figures)
+        now = time.time_ns()
+        for v in vehicles:
+            vid, seen = v["id"], v["last_seen_ns"]
+            snap.vehicles[vid] = VehicleFigures(
+                vid in online, v["bytes"], counts.get(vid, 0), lags.get(vid),
+                0.0 if vid in online else (now - seen) / 1e9 if seen else None)
+        self._snapshot = snap
+        return await asyncio.to_thread(exposition, self._registry)
 
 
 class ReceiverThread:
