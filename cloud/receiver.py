@@ -63,6 +63,7 @@ log = logging.getLogger(__name__)
 CATALOG_LAG_S = 1.0  # the catalog notes stored lengths at most this often per connection
 TICK_S = 1.0  # the offline rule and the upkeep run this often
 PRUNE_EVERY_S = 600.0
+HTTP_IDLE_S = 5.0  # an idle or unfinished HTTP connection is closed after this long
 
 
 def load_tokens(path: Path) -> dict[str, str]:
@@ -242,8 +243,11 @@ class Receiver:
     async def _start_http(self, ctx: ssl.SSLContext | None) -> None:
         cfg = self.cfg
         settings = ApiSettings(cfg.api_tokens, RateLimit(cfg.http_rate, 4 * cfg.http_rate))
+        # keepalive_timeout: an unfinished request (an HTTP/0.9 line, a client gone
+        # quiet) would hold its connection for aiohttp's default of an hour
         self._runner = web.AppRunner(Api(self, settings).app(), access_log=None,
-                                     handle_signals=False, shutdown_timeout=2.0)
+                                     handle_signals=False, shutdown_timeout=2.0,
+                                     keepalive_timeout=HTTP_IDLE_S)
         await self._runner.setup()
         site = web.TCPSite(self._runner, cfg.http_host, cfg.http_port, ssl_context=ctx)
         await site.start()

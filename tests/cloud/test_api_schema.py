@@ -4,6 +4,9 @@ content type and schema, and never a 5xx.
 
 The schema is loaded from the receiver's own ``/api/v1/openapi.json``; each operation is
 one test, fed by the operation's schemathesis strategy (positive and negative data).
+The receiver has API tokens and the cases carry an operator's: the document declares
+bearer/cookie security, and schemathesis's ``ignored_auth`` check sends none or a wrong one
+and expects 401/403 (without ``--api-tokens`` loopback callers are simply trusted).
 (``schemathesis.pytest.from_fixture`` would do the same, but it rewrites
 ``request.node._nodeid``, which pytest 9 no longer has.)
 """
@@ -18,14 +21,16 @@ from typing import Any
 import orjson
 import pytest
 import schemathesis
-from schemathesis.specs.openapi.checks import positive_data_acceptance
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from schemathesis.specs.openapi.checks import positive_data_acceptance
 
 from cloud.auth import ApiTokens, Caller
 from cloud.openapi import document
 from cloud.receiver import ReceiverConfig, ReceiverThread
 from tests.cloud.service import SESSION, VEHICLE, shipped_drive
+
+pytestmark = pytest.mark.integration  # a real receiver on loopback sockets
 
 SEGMENT = "seg-000001.mcap"
 # what a real client asks: the shipped drive's vehicle, session, segment, topics and fields
@@ -115,6 +120,7 @@ def test_the_served_document_is_the_one_in_the_code(receiver: ReceiverThread) ->
 def test_the_real_values_are_real(receiver: ReceiverThread) -> None:
     """The hooks' values hit data: the drive's segment and series exist."""
     base = f"{base_url(receiver)}/api/v1/vehicles/{VEHICLE}"
+
     def get(url: str) -> Any:
         return urllib.request.urlopen(urllib.request.Request(url, headers=AUTH), timeout=5)
 
