@@ -46,7 +46,7 @@ CREATE TABLE IF NOT EXISTS latest (
 CREATE TABLE IF NOT EXISTS progress (
     vehicle TEXT NOT NULL, segment TEXT NOT NULL, offset INTEGER NOT NULL,
     records INTEGER NOT NULL, done INTEGER NOT NULL, error TEXT,
-    PRIMARY KEY (vehicle, segment));
+    t_min INTEGER, t_max INTEGER, PRIMARY KEY (vehicle, segment));
 CREATE TABLE IF NOT EXISTS alert_events (
     id INTEGER PRIMARY KEY AUTOINCREMENT, vehicle TEXT NOT NULL, rule TEXT NOT NULL,
     severity TEXT NOT NULL, state TEXT NOT NULL, t_ns INTEGER NOT NULL, value REAL,
@@ -145,12 +145,18 @@ class SqliteStore:
                                                              OPT_NON_STR_KEYS))
                      for r in newest.values()])
                 self._insert_events(events)
+                times = [r.t_ns for r in records]
                 db.execute(
-                    "INSERT INTO progress VALUES (?, ?, ?, ?, ?, ?) ON CONFLICT (vehicle, "
-                    "segment) DO UPDATE SET offset = excluded.offset, records = "
-                    "excluded.records, done = excluded.done, error = excluded.error",
+                    "INSERT INTO progress VALUES (?, ?, ?, ?, ?, ?, ?, ?) ON CONFLICT "
+                    "(vehicle, segment) DO UPDATE SET offset = excluded.offset, records = "
+                    "excluded.records, done = excluded.done, error = excluded.error, "
+                    "t_min = MIN(COALESCE(t_min, excluded.t_min), "
+                    "COALESCE(excluded.t_min, t_min)), "
+                    "t_max = MAX(COALESCE(t_max, excluded.t_max), "
+                    "COALESCE(excluded.t_max, t_max))",
                     (vehicle, segment, progress.offset, progress.records,
-                     int(progress.done), progress.error))
+                     int(progress.done), progress.error, min(times, default=None),
+                     max(times, default=None)))
                 db.execute("COMMIT")
             except BaseException:
                 db.execute("ROLLBACK")
@@ -175,6 +181,15 @@ class SqliteStore:
     def vehicles(self) -> list[str]:
         """Vehicles with decoded records."""
         return [r[0] for r in self._rows("SELECT DISTINCT vehicle FROM latest ORDER BY 1")]
+
+    def sessions(self, vehicle: str) -> list[dict[str, Any]]:
+        """The vehicle's sessions with the time range and count of their records."""
+        rows = self._rows(
+            "SELECT substr(segment, 1, instr(segment, '/') - 1) AS session, MIN(t_min), "
+            "MAX(t_max), COUNT(*), SUM(records) FROM progress WHERE vehicle = ? "
+            "GROUP BY session ORDER BY session", (vehicle,))
+        return [{"session": r[0], "from_ns": r[1], "to_ns": r[2], "segments": r[3],
+                 "records": r[4]} for r in rows]
 
     def record_counts(self) -> dict[str, int]:
         """Records stored per vehicle (the progress rows count them)."""

@@ -136,6 +136,10 @@ class DecodedStore(Protocol):
         """Records stored per vehicle."""
         ...
 
+    def sessions(self, vehicle: str) -> list[dict[str, Any]]:
+        """``[{"session", "from_ns", "to_ns", "segments", "records"}]``, oldest first."""
+        ...
+
     def latest(self, vehicle: str) -> dict[str, dict[str, Any]]:
         """The newest record of every topic: ``{topic: {"t_ns", "data"}}``."""
         ...

@@ -50,6 +50,12 @@ def test_commit_stores_records_progress_and_latest(store):
     s = store.series("car1", "/power/bus", "power_w")
     assert (s.t_ns, s.values, s.bucketed) == ([i * 100 for i in range(10)],
                                               [float(i) for i in range(10)], False)
+    store.commit("car1", "s1/seg-000002.mcap", Progress(50, 1), [bus(5000, 1.0)])
+    store.commit("car1", "s2/seg-000001.mcap", Progress(50, 1), [bus(9000, 1.0)])
+    assert store.sessions("car1") == [
+        {"session": "s1", "from_ns": 0, "to_ns": 5000, "segments": 2, "records": 11},
+        {"session": "s2", "from_ns": 9000, "to_ns": 9000, "segments": 1, "records": 1}]
+    assert store.sessions("ghost") == []
 
 
 def test_an_older_record_does_not_replace_the_latest(store):
