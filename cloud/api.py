@@ -26,7 +26,9 @@ from aiohttp import WSMsgType, web
 from cloud import commands as cloud_commands
 from cloud.auth import LOOPBACK_CALLER, ApiTokens, Caller, RateLimit
 from cloud.catalog import Catalog, QueuedCommand
+from cloud.dashboard import PUBLIC_PATHS, STATIC, TOKEN_COOKIE, Dashboard, is_page, login_redirect
 from cloud.decoded_store import DEFAULT_MAX_POINTS, MAX_POINTS_LIMIT, DecodedStore, NotFound
+from cloud.laps import DEFAULT_RADIUS_M, lap_table
 from cloud.live import LiveHub
 from cloud.metrics import CONTENT_TYPE as METRICS_CONTENT_TYPE
 from cloud.openapi import document
@@ -38,8 +40,8 @@ log = logging.getLogger(__name__)
 API = "/api/v1"
 MAX_BODY = 1024 * 1024  # a twin-model command (base64) fits; nothing else comes close
 INT64 = (-(2**63), 2**63 - 1)
-PUBLIC = frozenset({f"{API}/openapi.json"})
-TOKEN_COOKIE = "sungate_token"
+PUBLIC = frozenset({f"{API}/openapi.json"}) | PUBLIC_PATHS
+ALL_POINTS = 2**62  # the store's every value (laps read whole series)
 Handler = Callable[[web.Request], Awaitable[web.StreamResponse]]
 CALLER = web.RequestKey("caller", Caller)
 
@@ -118,6 +120,16 @@ def _query(request: web.Request, allowed: set[str], required: set[str] = frozens
     return out
 
 
+def _float(name: str, raw: str, lo: float, hi: float) -> float:
+    try:
+        value = float(raw)
+    except ValueError:
+        raise ApiError(400, f"{name}: must be a number, got {raw[:40]!r}") from None
+    if not lo <= value <= hi:  # NaN fails too
+        raise ApiError(400, f"{name}: must be between {lo:g} and {hi:g}, got {raw[:40]}")
+    return value
+
+
 def _vehicle_id(raw: str) -> str:
     if not ID_RE.fullmatch(raw):
         raise ApiError(404, f"vehicle {raw[:80]!r}: no such vehicle (ids match "
@@ -141,10 +153,13 @@ class Api:
         r = app.router
         r.add_get(f"{API}/openapi.json", self.openapi)
         r.add_get(f"{API}/health", self.health)
+        r.add_get(f"{API}/me", self.me)
         r.add_get(f"{API}/vehicles", self.vehicles)
         r.add_get(f"{API}/vehicles/{{id}}/latest", self.latest)
         r.add_get(f"{API}/vehicles/{{id}}/fields", self.fields)
         r.add_get(f"{API}/vehicles/{{id}}/series", self.series)
+        r.add_get(f"{API}/vehicles/{{id}}/sessions", self.sessions)
+        r.add_get(f"{API}/vehicles/{{id}}/laps", self.laps)
         r.add_get(f"{API}/vehicles/{{id}}/segments", self.segments)
         r.add_get(f"{API}/vehicles/{{id}}/segments/{{session}}/{{segment}}", self.segment)
         r.add_get(f"{API}/vehicles/{{id}}/commands", self.list_commands)
@@ -152,6 +167,7 @@ class Api:
         r.add_get(f"{API}/alerts", self.alerts)
         r.add_get(f"{API}/live", self.live)
         r.add_get("/metrics", self.metrics)
+        Dashboard(self.settings.tokens).add_routes(r)
         return app
 
     # -- middlewares ---------------------------------------------------------------
@@ -190,10 +206,15 @@ class Api:
     @web.middleware
     async def _guard(self, request: web.Request, handler: Handler) -> web.StreamResponse:
         """Authentication, then the caller's rate limit."""
-        if request.path in PUBLIC:
+        if request.path in PUBLIC or request.path.startswith(STATIC):
             who: Caller | None = None
         else:
-            who = self.caller(request)
+            try:
+                who = self.caller(request)
+            except ApiError:
+                if is_page(request.path) and request.method == "GET":
+                    raise login_redirect(request.path) from None
+                raise
             request[CALLER] = who
         key = who.name if who is not None and self.settings.tokens is not None else \
             (request.remote or "?")
@@ -225,6 +246,13 @@ class Api:
         """Connections, rejections, decoding."""
         _query(request, set())
         return json_response(self.service.health())
+
+    async def me(self, request: web.Request) -> web.Response:
+        """Who is calling: the token's name and role (the page hides what it may not do)."""
+        _query(request, set())
+        who = request[CALLER]
+        return json_response({"name": who.name, "role": who.role,
+                              "auth": self.settings.tokens is not None})
 
     async def vehicles(self, request: web.Request) -> web.Response:
         """Every vehicle, online or not, with its latest values and active alerts."""
@@ -274,6 +302,53 @@ class Api:
         except NotFound as exc:
             raise ApiError(404, str(exc)) from None
         return json_response(s.to_obj())
+
+    async def sessions(self, request: web.Request) -> web.Response:
+        """The vehicle's sessions and the time range of their records."""
+        _query(request, set())
+        vehicle = await self._known(request.match_info["id"])
+        return json_response(await asyncio.to_thread(self.service.store.sessions, vehicle))
+
+    async def laps(self, request: web.Request) -> web.Response:
+        """Laps between crossings of a start/finish gate (default: the first position)."""
+        q = _query(request, {"from_ns", "to_ns", "gate_lat", "gate_lon", "radius_m"})
+        vehicle = await self._known(request.match_info["id"])
+        lo = _int("from_ns", q["from_ns"], *INT64) if "from_ns" in q else None
+        hi = _int("to_ns", q["to_ns"], *INT64) if "to_ns" in q else None
+        if ("gate_lat" in q) != ("gate_lon" in q):
+            raise ApiError(400, "gate_lat: give gate_lat and gate_lon together")
+        gate = (_float("gate_lat", q["gate_lat"], -90, 90),
+                _float("gate_lon", q["gate_lon"], -180, 180)) if "gate_lat" in q else None
+        radius = _float("radius_m", q["radius_m"], 1, 1000) if "radius_m" in q \
+            else DEFAULT_RADIUS_M
+        store = self.service.store
+
+        def pairs(topic: str, field: str, a: int | None, b: int | None
+                  ) -> list[tuple[int, float]]:
+            try:
+                s = store.series(vehicle, topic, field, a, b, ALL_POINTS)
+            except NotFound:
+                return []
+            return list(zip(s.t_ns, s.values, strict=True))
+
+        def compute() -> dict[str, Any]:
+            a, b = lo, hi
+            if a is None and b is None:  # the newest session
+                sessions = [s for s in store.sessions(vehicle) if s["from_ns"] is not None]
+                if sessions:
+                    a, b = sessions[-1]["from_ns"], sessions[-1]["to_ns"]
+            lat = pairs("/gps/fix", "latitude", a, b)
+            lon = dict(pairs("/gps/fix", "longitude", a, b))
+            fixes = [(t, y, lon[t]) for t, y in lat if t in lon]
+            used, laps = lap_table(
+                fixes, pairs("/power/bus", "power_w", a, b), pairs("/power/pv", "power_w", a, b),
+                pairs("/twin/energy", "measured_consumed_kwh", a, b),
+                pairs("/twin/energy", "twin_consumed_kwh", a, b), gate, radius)
+            return {"gate": None if used is None else
+                    {"lat": used[0], "lon": used[1], "radius_m": radius},
+                    "from_ns": a, "to_ns": b, "laps": [lap.to_obj() for lap in laps]}
+
+        return json_response(await asyncio.to_thread(compute))
 
     async def segments(self, request: web.Request) -> web.Response:
         """Sessions and their segments: length, sealed, sha256."""

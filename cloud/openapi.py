@@ -117,6 +117,10 @@ def document() -> dict[str, Any]:
     """The OpenAPI 3.1 document."""
     int64 = {"type": "integer", "minimum": -(2**63), "maximum": 2**63 - 1}
     paths: dict[str, Any] = {
+        "/api/v1/me": {"get": _op("who is calling", _json(
+            {"type": "object", "required": ["name", "role", "auth"],
+             "properties": {"name": _STR, "role": {"enum": ["viewer", "operator"]},
+                            "auth": {"type": "boolean"}}}, "the caller"), (400,), [])},
         "/api/v1/health": {"get": _op("receiver health", _json(_OBJ, "connections, "
                                       "rejections, decoding"), (400,), [])},
         "/api/v1/vehicles": {"get": _op(
@@ -141,6 +145,43 @@ def document() -> dict[str, Any]:
              _q("to_ns", int64, doc="inclusive, UTC ns"),
              _q("max_points", {"type": "integer", "minimum": 1, "maximum": 100000},
                 doc="default 2000")])},
+        "/api/v1/vehicles/{id}/sessions": {"get": _op(
+            "sessions and the time range of their decoded records",
+            _json({"type": "array", "items": {
+                "type": "object", "required": ["session", "from_ns", "to_ns", "segments",
+                                               "records"],
+                "properties": {"session": _STR, "from_ns": _NINT, "to_ns": _NINT,
+                               "segments": _INT, "records": _INT}}}, "sessions"),
+            (400, 404), [_ID])},
+        "/api/v1/vehicles/{id}/laps": {"get": _op(
+            "laps between passes of a start/finish gate (default: the newest session's "
+            "first position) with time, distance, energy and the twin's error",
+            _json({"type": "object", "required": ["gate", "from_ns", "to_ns", "laps"],
+                   "properties": {
+                       "gate": {"type": ["object", "null"], "properties": {
+                           "lat": {"type": "number"}, "lon": {"type": "number"},
+                           "radius_m": {"type": "number"}}},
+                       "from_ns": _NINT, "to_ns": _NINT,
+                       "laps": {"type": "array", "items": {
+                           "type": "object",
+                           "required": ["number", "start_ns", "end_ns", "time_s",
+                                        "distance_m", "mean_speed_kmh", "energy_used_kwh",
+                                        "energy_gained_kwh", "twin_error_pct"],
+                           "properties": {
+                               "number": _INT, "start_ns": _INT, "end_ns": _INT,
+                               "time_s": {"type": "number"}, "distance_m": {"type": "number"},
+                               "mean_speed_kmh": {"type": "number"},
+                               "energy_used_kwh": {"type": ["number", "null"]},
+                               "energy_gained_kwh": {"type": ["number", "null"]},
+                               "twin_error_pct": {"type": ["number", "null"]}}}}}},
+                  "laps"), (400, 404),
+            [_ID, _q("from_ns", int64, doc="inclusive; default the newest session"),
+             _q("to_ns", int64, doc="inclusive"),
+             _q("gate_lat", {"type": "number", "minimum": -90, "maximum": 90},
+                doc="with gate_lon (one without the other is a 400)"),
+             _q("gate_lon", {"type": "number", "minimum": -180, "maximum": 180}),
+             _q("radius_m", {"type": "number", "minimum": 1, "maximum": 1000},
+                doc="default 15")])},
         "/api/v1/vehicles/{id}/segments": {"get": _op(
             "sessions and segments", _json(_SEGMENTS, "segments"), (400, 404), [_ID])},
         "/api/v1/vehicles/{id}/segments/{session}/{segment}": {"get": _op(

@@ -40,6 +40,18 @@ class Drive:
                 if r.topic == topic and field in r.data]
 
 
+LAP_S = 12.0  # the synthetic car circles a 21 m radius at 11 m/s: a lap every 12 s
+CENTRE = (22.5, 114.0)
+
+
+def circle_fix(seconds: float) -> tuple[float, float]:
+    """Where the synthetic car is: on a circle north of CENTRE, starting at its south."""
+    r_deg = 21.0 / 111_195.0
+    a = 2 * math.pi * seconds / LAP_S
+    return (CENTRE[0] + r_deg * (1 - math.cos(a)),
+            CENTRE[1] + r_deg * math.sin(a) / math.cos(math.radians(CENTRE[0])))
+
+
 def drive_records(seconds: float, rate_hz: float = 10.0, t0_ns: int = UTC0) -> list[Record]:
     """Records of a drive: /power/bus at ``rate_hz`` whose power rises over 1500 W and falls
     back (for alerts), /twin/state at 1 Hz, /gateway/health at 1 Hz, a /gps/fix, raw bytes."""
@@ -58,7 +70,8 @@ def drive_records(seconds: float, rate_hz: float = 10.0, t0_ns: int = UTC0) -> l
             out.append(Record("/gateway/health", t + 2, {
                 "devices": {"daq": {"frames": 10 * s, "errors": 0}},
                 "uplink": {"backlog_bytes": 1000 + s}}, t + 2))
-            out.append(Record("/gps/fix", t + 3, {"latitude": 22.5, "longitude": 114.0,
+            lat, lon = circle_fix(s)
+            out.append(Record("/gps/fix", t + 3, {"latitude": lat, "longitude": lon,
                                                   "altitude": 10.0}, t + 3))
             out.append(Record("/raw/daq", t + 4, {"bytes_b64": "AAEC"}, t + 4))
     return out

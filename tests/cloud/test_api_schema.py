@@ -100,6 +100,8 @@ def api_schema(receiver: ReceiverThread) -> Any:
         lo, hi = query.get("from_ns"), query.get("to_ns")
         if isinstance(lo, int) and isinstance(hi, int) and lo > hi:
             query = {**query, "from_ns": hi, "to_ns": lo}
+        if ("gate_lat" in query) != ("gate_lon" in query):  # they go together (a 400)
+            query = {k: v for k, v in query.items() if k not in ("gate_lat", "gate_lon")}
         options = [query]
         if "topic" in query and "field" in query:
             options += [{**query, "topic": t, "field": f} for t, f in REAL_SERIES]
