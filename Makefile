@@ -4,7 +4,9 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-test
 
-.PHONY: venv demo test check soak bench lint clean
+CHROMIUM ?= /usr/bin/chromium
+
+.PHONY: venv demo test check soak bench lint clean browser
 
 $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -16,8 +18,17 @@ venv: $(STAMP)
 demo: $(STAMP)
 	$(VENV)/bin/sungate demo
 
-test: $(STAMP)
+test: $(STAMP) browser
 	$(PY) -m pytest -q -m "not soak"
+
+# The dashboard's browser tests drive Debian's Chromium; install it where we may (root,
+# apt), else the tests say why they are skipped.
+browser:
+	@test -x $(CHROMIUM) || { [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null && \
+	  { DEBIAN_FRONTEND=noninteractive apt-get install -y -q chromium >/dev/null 2>&1 || \
+	    { apt-get update -q >/dev/null 2>&1 && \
+	      DEBIAN_FRONTEND=noninteractive apt-get install -y -q chromium >/dev/null 2>&1; }; }; } || \
+	  echo "make: $(CHROMIUM) is missing and could not be installed: browser tests will skip"
 
 # The fast loop: unit tests only (no integration, no long computations, no soak).
 check: $(STAMP)

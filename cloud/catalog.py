@@ -111,6 +111,10 @@ class Catalog:
             "boot_id = COALESCE(NULLIF(excluded.boot_id, ''), boot_id)",
             (vehicle, now, now, int(online), peer, software, boot_id))
 
+    def vehicle_touched(self, vehicle: str) -> None:
+        """``vehicle`` sent data now (its last seen time)."""
+        self._exec("UPDATE vehicles SET last_seen_ns = ? WHERE id = ?", (time.time_ns(), vehicle))
+
     def all_offline(self) -> None:
         """At receiver start nobody is connected."""
         self._exec("UPDATE vehicles SET online = 0")

@@ -20,6 +20,9 @@ WEB_DIR = Path(__file__).with_name("web")
 TOKEN_COOKIE = "sungate_token"
 COOKIE_MAX_AGE_S = 7 * 86400  # a race week
 PUBLIC_PATHS = frozenset({"/login", "/logout"})
+# Every asset from this server, no inline script or style: nothing else can run or load.
+CSP = ("default-src 'self'; img-src 'self' data:; connect-src 'self'; "
+       "frame-ancestors 'none'; base-uri 'none'; form-action 'self'")
 STATIC = "/static/"
 
 
@@ -50,17 +53,17 @@ class Dashboard:
 
     async def fleet(self, request: web.Request) -> web.FileResponse:
         """Every vehicle."""
-        return web.FileResponse(WEB_DIR / "fleet.html")
+        return page("fleet.html")
 
     async def car(self, request: web.Request) -> web.FileResponse:
         """One car (the page reads its id from the URL)."""
-        return web.FileResponse(WEB_DIR / "car.html")
+        return page("car.html")
 
     async def login_form(self, request: web.Request) -> web.StreamResponse:
         """The form; without tokens there is nothing to log in to."""
         if self.tokens is None:
             raise web.HTTPFound("/")
-        return web.FileResponse(WEB_DIR / "login.html")
+        return page("login.html")
 
     async def login(self, request: web.Request) -> web.StreamResponse:
         """Check the token; set the cookie and go back where the user came from."""
@@ -81,6 +84,13 @@ class Dashboard:
         response = web.HTTPFound("/login" if self.tokens is not None else "/")
         response.del_cookie(TOKEN_COOKIE, path="/")
         raise response
+
+
+def page(name: str) -> web.FileResponse:
+    """An HTML page of the package, under the content security policy."""
+    return web.FileResponse(WEB_DIR / name, headers={"Content-Security-Policy": CSP,
+                                                     "X-Content-Type-Options": "nosniff",
+                                                     "Cache-Control": "no-cache"})
 
 
 def _safe_next(target: str) -> str:

@@ -476,6 +476,8 @@ class Receiver:
         """Write the lengths stored since the last note to the catalog (one per key)."""
         for key, n in conn.catalog_due.items():
             self.catalog.segment_update(conn.vehicle, key, n)
+        if conn.catalog_due:
+            self.catalog.vehicle_touched(conn.vehicle)  # last seen: its newest data
         conn.catalog_due.clear()
         conn.catalog_t = time.monotonic()
 

@@ -95,8 +95,8 @@ def run_demo(plan: DemoPlan, out: Any = None) -> tuple[int, dict[str, Any]]:
         # The cloud receiver in a process of its own, as it would be: it decompresses and
         # re-creates chunks, and in the gateway's process it would share its GIL.
         cloud_port, api_port = exits.enter_context(_receiver(root / "cloud", workdir))
-        print(f"cloud API: http://127.0.0.1:{api_port}/api/v1/vehicles (live stream: "
-              f"ws://127.0.0.1:{api_port}/api/v1/live)", file=out, flush=True)
+        print(f"dashboard: http://127.0.0.1:{api_port}/  (API: http://127.0.0.1:{api_port}"
+              f"/api/v1/, live: ws://127.0.0.1:{api_port}/api/v1/live)", file=out, flush=True)
         emulator = exits.enter_context(_emulator(plan, epoch, workdir))
         cfg = config.with_overrides(config.default(), **_demo_overrides(
             emulator.ports, cloud_port, plan.speedup, load_scenario(plan.scenario)))

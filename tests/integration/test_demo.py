@@ -4,6 +4,7 @@ cloud receiver and the twin; the summary is checked against the MCAP files thems
 from __future__ import annotations
 
 import json
+import re
 from itertools import pairwise
 from pathlib import Path
 
@@ -39,6 +40,7 @@ def test_short_demo_summary_matches_the_logs(procs: Procs, tmp_path: Path) -> No
                     str(tmp_path / "d"), "--summary", str(summary_path), timeout=150)
     assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
     assert "paper measured" in res.stdout and "sungate twin" in res.stdout
+    assert re.search(r"dashboard: http://127\.0\.0\.1:\d+/", res.stdout)
     s = json.loads(summary_path.read_text())
     assert set(s) >= {"scenario", "sim_duration_s", "wall_s", "records", "energy", "uplink",
                       "health"}
