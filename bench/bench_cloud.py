@@ -366,11 +366,11 @@ def cars_run(root: Path, procs: Processes, frames: list[tuple[float, int, bytes]
         ix = rt.receiver.indexer if rt.receiver else None
         assert ix is not None
         r0 = rt.call(lambda: ix.records)
-        w0 = descendants_cpu(me, {cars.pid or 0}, min_depth=2)
+        w0 = descendants_cpu(me, {cars.pid or 0})
         c0, t0 = time.process_time(), time.perf_counter()
         time.sleep(seconds - 3)
         cpu, wall = time.process_time() - c0, time.perf_counter() - t0
-        w1 = descendants_cpu(me, {cars.pid or 0}, min_depth=2)
+        w1 = descendants_cpu(me, {cars.pid or 0})
         r1 = rt.call(lambda: ix.records)
         cars.join(seconds + 60)
         assert cars.exitcode == 0, f"simulated cars failed (exit {cars.exitcode})"
@@ -384,7 +384,7 @@ def cars_run(root: Path, procs: Processes, frames: list[tuple[float, int, bytes]
                 assert time.monotonic() < limit, "the decode worker did not drain"
                 time.sleep(0.2)
             out["drain_s"] = time.perf_counter() - t_end
-            worker = descendants_cpu(me, {cars.pid or 0}, min_depth=2)
+            worker = descendants_cpu(me, {cars.pid or 0})
             out["records"] = rt.call(lambda: ix.records)
             out["worker_cpu"] = sum(worker.values())
             out["failures"] = rt.call(lambda: ix.failures)
@@ -440,10 +440,18 @@ def templates(segment: Path) -> tuple[dict[str, list[dict[str, Any]]], dict[str,
     """Per topic: the recorded data, and the rate (Hz, to 0.05 Hz)."""
     msgs = SegmentFollower(segment).read(segment.stat().st_size)
     data: dict[str, list[dict[str, Any]]] = defaultdict(list)
+    times: dict[str, list[int]] = defaultdict(list)
     for m in msgs:
         data[m.topic].append(m.data)
+        times[m.topic].append(m.log_time_ns)
     span_s = (msgs[-1].log_time_ns - msgs[0].log_time_ns) / 1e9
-    rates = {t: max(0.05, round(len(v) / span_s * 20) / 20) for t, v in data.items()}
+    rates = {}
+    for topic, ts in times.items():
+        rate = len(ts) / span_s
+        own = (ts[-1] - ts[0]) / 1e9  # a periodic topic: (n - 1) intervals over its span
+        if len(ts) > 2 and own > 0 and abs((len(ts) - 1) / own - rate) < 0.1 * rate:
+            rate = (len(ts) - 1) / own
+        rates[topic] = max(0.05, round(rate * 20) / 20)
     return dict(data), rates
 
 
@@ -683,6 +691,12 @@ def part_live(root: Path, procs: Processes, seconds: float, n: int) -> None:
         f"{t} {m / 1e9:.3f} s" for m, t in worst))
 
 
+def load() -> None:
+    """The machine's load (other work beside the bench shows here)."""
+    print("   load average (1, 5 min): {:.1f}, {:.1f}".format(*os.getloadavg()[:2]),
+          flush=True)
+
+
 def main() -> None:
     record_s = _env("SUNGATE_BENCH_RECORD_S", 60)
     runs = int(_env("SUNGATE_BENCH_RUNS", 2))
@@ -699,11 +713,15 @@ def main() -> None:
             try:
                 segment = record_car(procs, root, record_s)
                 part_decode(root, segment, record_s, runs)
+                load()
                 if n_cars > 0:
                     part_cars(root, procs, segment, n_cars)
+                    load()
                 part_series(root, procs, segment, hour_s, runs)
+                load()
                 if live_s > 0:
                     part_live(root, procs, live_s, n_clients)
+                    load()
             finally:
                 procs.close()
     finally:
