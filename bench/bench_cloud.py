@@ -503,10 +503,11 @@ def part_series(root: Path, procs: Processes, segment: Path, hour_s: int, runs: 
             ser = db.series(VEHICLE, TOPIC, FIELD, max_points=1000)
             ts.append(time.perf_counter() - t)
         direct.append(sorted(ts))
-    n = sum(ser.count or [])
-    assert ser.bucketed and n == 10 * hour_s, (ser.bucketed, n)
+    n = sum(ser.count) if ser.count is not None else len(ser.values)
+    assert n == 10 * hour_s, (ser.bucketed, n)
     db.close()
-    print(f"   SqliteStore.series({TOPIC} {FIELD}: {n} points -> {len(ser.t_ns)} buckets), "
+    print(f"   SqliteStore.series({TOPIC} {FIELD}: {n} points -> {len(ser.t_ns)} "
+          f"{'buckets' if ser.bucketed else 'exact values'}), "
           f"50 calls: median {span([statistics.median(x) * 1e3 for x in direct], '{:.1f}')}"
           f" ms, p99 {span([pct(x, 0.99) * 1e3 for x in direct], '{:.1f}')} ms, max "
           f"{span([x[-1] * 1e3 for x in direct], '{:.1f}')} ms")
@@ -533,7 +534,8 @@ def part_series(root: Path, procs: Processes, segment: Path, hour_s: int, runs: 
                     ts.append(dt)
             conn.close()
             size = len(body)
-            assert sum(orjson.loads(body)["count"]) == n
+            got = orjson.loads(body)
+            assert (sum(got["count"]) if got["bucketed"] else len(got["values"])) == n
             over_http.append(sorted(ts))
     finally:
         Processes.end(p)
@@ -631,6 +633,7 @@ def part_live(root: Path, procs: Processes, seconds: float, n: int) -> None:
         b1, w1 = time.process_time(), time.perf_counter()
         k1 = _children_cpu()
     finally:
+        Processes.end(car, grace_s=5.0)  # gone already, unless this part failed
         Processes.end(server)
     assert car.returncode == 0, (root / "car-live.log").read_text()[-2000:]
     names = {i: t for t, i in topics.items()}

@@ -98,7 +98,8 @@ class Decoder:
         else:
             follower, total, _ = entry
         messages = follower.read(job.length)
-        records = [Decoded(m.topic, m.log_time_ns, m.data) for m in messages]
+        # t_ns is the measurement time (MCAP publish_time), as in `sungate log cat`
+        records = [Decoded(m.topic, m.publish_time_ns, m.data) for m in messages]
         events: list[AlertEvent] = []
         if self.alerts is not None:
             feed = self.alerts.feed

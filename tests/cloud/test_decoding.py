@@ -46,7 +46,7 @@ def stored_power(store: SqliteStore) -> list[tuple[int, float]]:
 
 
 def mcap_power(path: Path) -> list[tuple[int, float]]:
-    return [(m.log_time_ns, m.data["power_w"]) for m in iter_messages(path)
+    return [(m.publish_time_ns, m.data["power_w"]) for m in iter_messages(path)
             if m.topic == "/power/bus"]
 
 

@@ -110,20 +110,22 @@ def test_serve_decodes_what_run_ships_and_serves_it_live(procs, tmp_path):
 
     messages = _cloud_messages(cloud)
     # series: value for value what the cloud's MCAP copy holds
-    expected = [(m.log_time_ns, m.data["power_w"]) for m in messages if m.topic == "/power/bus"]
+    expected = sorted((m.publish_time_ns, m.data["power_w"]) for m in messages
+                      if m.topic == "/power/bus")
     assert len(expected) > 50
     s = _get(http, f"/api/v1/vehicles/{VEHICLE}/series", topic="/power/bus", field="power_w",
              max_points="100000")
     assert not s["bucketed"]
     assert list(zip(s["t_ns"], s["values"], strict=True)) == expected
     latest = _get(http, f"/api/v1/vehicles/{VEHICLE}/latest")
-    newest = max((m for m in messages if m.topic == "/gps/velocity"), key=lambda m: m.log_time_ns)
-    assert latest["/gps/velocity"] == {"t_ns": newest.log_time_ns, "data": newest.data}
+    newest = max((m for m in messages if m.topic == "/gps/velocity"),
+                 key=lambda m: m.publish_time_ns)
+    assert latest["/gps/velocity"] == {"t_ns": newest.publish_time_ns, "data": newest.data}
     (v,) = _get(http, "/api/v1/vehicles")
     assert v["id"] == VEHICLE and v["online"] is False and v["lag_bytes"] is not None
 
     # live: every client saw the cloud's records in its order, each once, nothing skipped
-    order = [(m.topic, m.log_time_ns, m.data) for m in messages
+    order = [(m.topic, m.publish_time_ns, m.data) for m in messages
              if not m.topic.startswith("/raw/")]
     for c in live:
         got = [(r["topic"], r["t_ns"], r["data"]) for r in c if r["topic"] != "/alerts"]
@@ -169,7 +171,7 @@ def test_decoding_is_exactly_once_across_a_receiver_sigkill(procs, tmp_path):
         s = _get(http, f"/api/v1/vehicles/{VEHICLE}/series", topic=topic, field=field,
                  max_points="100000")
         got[topic] = len(s["t_ns"])
-        assert s["t_ns"] == sorted(m.log_time_ns for m in messages if m.topic == topic)
+        assert s["t_ns"] == sorted(m.publish_time_ns for m in messages if m.topic == topic)
     assert got == {t: want[t] for t in got}
     with urllib.request.urlopen(f"http://127.0.0.1:{http}/metrics", timeout=10) as r:
         text = r.read().decode()
