@@ -32,7 +32,7 @@ from gateway.uplink.protocol import check_id, check_segment
 
 log = logging.getLogger(__name__)
 
-LOCK_NAME = ".decoder.lock"
+LOCK_NAME = ".decoder.lock"  # the receiver's: one receiver decodes a directory
 IDLE_FOLLOWER_S = 600.0  # a segment not grown for this long gives its follower back
 PR_SET_PDEATHSIG = 1
 LOCK_WAIT_S = 10.0  # a dying worker's last transaction, at most
@@ -146,11 +146,13 @@ _decoder: Decoder | None = None
 _lock_file: IO[Any] | None = None
 
 
-def take_lock(data_dir: Path, wait_s: float = 0.0) -> IO[Any]:
-    """The data directory's decoder lock (held until the process ends): a worker left by a
-    killed receiver finishes its transaction before a new one reads the progress.
-    BlockingIOError when another process still holds it after ``wait_s``."""
-    f = open(Path(data_dir) / LOCK_NAME, "a+")  # noqa: SIM115 - held for the process's life
+def take_lock(data_dir: Path, wait_s: float = 0.0, name: str = LOCK_NAME) -> IO[Any]:
+    """A lock file of the data directory, held until closed or the process ends: the
+    receiver's (one receiver decodes a directory; ``reindex`` waits for none) or a
+    worker's (a worker left by a killed receiver finishes its transaction before its
+    successor reads the progress). BlockingIOError when another process still holds it
+    after ``wait_s``."""
+    f = open(Path(data_dir) / name, "a+")  # noqa: SIM115 - held for the process's life
     end = time.monotonic() + wait_s
     while True:
         try:
@@ -163,18 +165,23 @@ def take_lock(data_dir: Path, wait_s: float = 0.0) -> IO[Any]:
             time.sleep(0.05)
 
 
-def init_worker(data_dir: str, alerts: AlertConfig | None) -> None:
-    """Pool initializer: die with the receiver, take the lock, open the store."""
+def worker_lock_name(index: int) -> str:
+    """The lock file of decode worker ``index``."""
+    return f".decoder-{index}.lock"
+
+
+def init_worker(data_dir: str, alerts: AlertConfig | None, index: int = 0) -> None:
+    """Pool initializer: die with the receiver, take the worker's lock, open the store."""
     global _decoder, _lock_file
     if sys.platform.startswith("linux"):
         with contextlib.suppress(OSError, AttributeError):
             ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the receiver ends the worker itself
     try:
-        _lock_file = take_lock(Path(data_dir), LOCK_WAIT_S)
+        _lock_file = take_lock(Path(data_dir), LOCK_WAIT_S, worker_lock_name(index))
     except BlockingIOError:
-        raise RuntimeError(f"{data_dir}: another process decodes here (a second receiver "
-                           "on the same --data?)") from None
+        raise RuntimeError(f"{data_dir}: decode worker {index} of an earlier receiver "
+                           "still runs") from None
     _decoder = Decoder(Path(data_dir), alerts)
     log.debug("decode worker %d for %s", os.getpid(), data_dir)
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 import asyncio
 import logging
 import multiprocessing
+import zlib
 from collections.abc import Callable, Iterable
 from concurrent.futures import Executor, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
@@ -35,12 +36,31 @@ def _context() -> Any:
     return multiprocessing.get_context("spawn")
 
 
+class _Shard:
+    """One decode worker process and the queue of segments waiting for it."""
+
+    def __init__(self, index: int) -> None:
+        self.index = index
+        self.queue: asyncio.Queue[Key] = asyncio.Queue()
+        self.pool: Executor | None = None
+        self.task: asyncio.Task[None] | None = None
+        self.running: Key | None = None
+
+
 class Indexer:
-    """Decode jobs for one data directory; use on the receiver's event loop."""
+    """Decode jobs for one data directory; use on the receiver's event loop.
+
+    With ``workers`` > 1 the vehicles are spread over that many worker processes (by a
+    hash of the id, so one vehicle's segments, and its alert state, stay in one worker);
+    they share the store, whose writes SQLite serialises.
+    """
 
     def __init__(self, data_dir: Path, alerts: AlertConfig | None,
                  on_result: Callable[[JobResult], None],
-                 watching: Callable[[str], bool] = lambda vehicle: False) -> None:
+                 watching: Callable[[str], bool] = lambda vehicle: False,
+                 workers: int = 1) -> None:
+        if workers < 1:
+            raise ValueError(f"workers must be >= 1, got {workers}")
         self.data_dir = Path(data_dir)
         self.alerts = alerts
         self.on_result = on_result
@@ -48,16 +68,16 @@ class Indexer:
         self._target: dict[Key, int] = {}  # durable length to decode to
         self._decoded: dict[Key, int] = {}  # offset decoding reached
         self._finished: set[Key] = set()  # done or stopped for good
-        self._queue: asyncio.Queue[Key] = asyncio.Queue()
         self._queued: set[Key] = set()
-        self._pool: Executor | None = None
-        self._task: asyncio.Task[None] | None = None
-        self._running: Key | None = None
+        self._shards = [_Shard(i) for i in range(workers)]
         self.jobs = 0
         self.records = 0
         self.decode_s = 0.0
         self.failures = 0
         self.restarts = 0
+
+    def _shard(self, vehicle: str) -> _Shard:
+        return self._shards[zlib.crc32(vehicle.encode()) % len(self._shards)]
 
     # -- from the receiver -----------------------------------------------------------
 
@@ -68,11 +88,7 @@ class Indexer:
             return
         self._target[key] = length
         self._decoded.setdefault(key, 0)
-        if key not in self._queued:
-            self._queued.add(key)
-            self._queue.put_nowait(key)
-        if self._task is None:
-            self._task = asyncio.get_running_loop().create_task(self._run())
+        self._requeue(key)
 
     def resume(self, segments: Iterable[tuple[str, str, int]],
                progress: dict[Key, Any]) -> int:
@@ -94,7 +110,12 @@ class Indexer:
     @property
     def idle(self) -> bool:
         """No job queued or running (everything notified so far is decoded)."""
-        return not self._queued and self._running is None
+        return not self._queued and all(s.running is None for s in self._shards)
+
+    @property
+    def workers(self) -> int:
+        """How many worker processes decode (at most)."""
+        return len(self._shards)
 
     @property
     def backlog_bytes(self) -> int:
@@ -103,43 +124,47 @@ class Indexer:
                    if k not in self._finished)
 
     async def prune(self, before_ns: int) -> int:
-        """Retention, run by the worker (it owns the store's writes)."""
+        """Retention, run by a worker (the workers own the store's writes)."""
         loop = asyncio.get_running_loop()
-        return int(await loop.run_in_executor(self._executor(), prune_job, before_ns))
+        return int(await loop.run_in_executor(self._executor(self._shards[0]), prune_job,
+                                              before_ns))
 
     async def stop(self) -> None:
-        """Stop sending jobs; end the worker."""
-        if self._task is not None:
-            self._task.cancel()
-            await asyncio.gather(self._task, return_exceptions=True)
-        if self._pool is not None:
-            pool, self._pool = self._pool, None
-            await asyncio.to_thread(pool.shutdown, wait=True, cancel_futures=True)
+        """Stop sending jobs; end the workers."""
+        tasks = [s.task for s in self._shards if s.task is not None]
+        for t in tasks:
+            t.cancel()
+        await asyncio.gather(*tasks, return_exceptions=True)
+        for shard in self._shards:
+            if shard.pool is not None:
+                pool, shard.pool = shard.pool, None
+                await asyncio.to_thread(pool.shutdown, wait=True, cancel_futures=True)
 
-    # -- the job loop ----------------------------------------------------------------
+    # -- the job loops ---------------------------------------------------------------
 
-    def _executor(self) -> Executor:
-        if self._pool is None:
-            self._pool = ProcessPoolExecutor(1, mp_context=_context(),
+    def _executor(self, shard: _Shard) -> Executor:
+        if shard.pool is None:
+            shard.pool = ProcessPoolExecutor(1, mp_context=_context(),
                                              initializer=init_worker,
-                                             initargs=(str(self.data_dir), self.alerts))
-        return self._pool
+                                             initargs=(str(self.data_dir), self.alerts,
+                                                       shard.index))
+        return shard.pool
 
-    async def _run(self) -> None:
+    async def _run(self, shard: _Shard) -> None:
         loop = asyncio.get_running_loop()
         while True:
-            key = await self._queue.get()
+            key = await shard.queue.get()
             self._queued.discard(key)
             target = self._target[key]
             job = Job(key[0], key[1], target, self.watching(key[0]))
-            self._running = key
+            shard.running = key
             try:
-                result = await loop.run_in_executor(self._executor(), run_job, job)
+                result = await loop.run_in_executor(self._executor(shard), run_job, job)
             except BrokenProcessPool:
-                log.error("the decode worker died; starting another (it resumes from the "
-                          "stored offsets)")
+                log.error("decode worker %d died; starting another (it resumes from the "
+                          "stored offsets)", shard.index)
                 self.restarts += 1
-                broken, self._pool = self._pool, None
+                broken, shard.pool = shard.pool, None
                 if broken is not None:
                     broken.shutdown(wait=False, cancel_futures=True)
                 self._requeue(key)
@@ -151,7 +176,7 @@ class Indexer:
                 self._finished.add(key)
                 continue
             finally:
-                self._running = None
+                shard.running = None
             self.jobs += 1
             self.records += result.records
             self.decode_s += result.decode_s
@@ -168,6 +193,10 @@ class Indexer:
                 log.exception("handling a decode result failed")
 
     def _requeue(self, key: Key) -> None:
-        if key not in self._queued:
-            self._queued.add(key)
-            self._queue.put_nowait(key)
+        if key in self._queued:
+            return
+        shard = self._shard(key[0])
+        self._queued.add(key)
+        shard.queue.put_nowait(key)
+        if shard.task is None:
+            shard.task = asyncio.get_running_loop().create_task(self._run(shard))

@@ -28,7 +28,7 @@ import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
 import orjson
 import zstandard
@@ -38,7 +38,7 @@ from cloud.alerts import AlertConfig, AlertEvent, OfflineAlerts, default_alerts
 from cloud.api import Api, ApiSettings, lag_bytes
 from cloud.auth import ApiTokens, RateLimit
 from cloud.catalog import Catalog
-from cloud.decode_worker import JobResult
+from cloud.decode_worker import LOCK_WAIT_S, JobResult, take_lock
 from cloud.decoded_sqlite import SqliteStore
 from cloud.indexer import Indexer
 from cloud.live import DEFAULT_QUEUE, LiveHub
@@ -111,6 +111,7 @@ class ReceiverConfig:
     server_name: str = "sungate-cloud"
     compression: bool = True  # accept the zstd stream and APPEND_CODED (protocol 2)
     decode: bool = True  # decode what arrives (the API, the live stream, the alerts)
+    decode_workers: int = 1  # worker processes; vehicles are spread over them
     alerts: AlertConfig | None = field(default_factory=default_alerts)
     api_tokens: ApiTokens | None = None  # None: the HTTP port is loopback only
     http_rate: float = 50.0  # requests/s per caller (bursts of 4x)
@@ -153,7 +154,9 @@ class Receiver:
         self.catalog = Catalog(cfg.data_dir)
         self.store = SqliteStore(cfg.data_dir)
         self.hub = LiveHub(cfg.live_queue)
-        self.indexer = Indexer(cfg.data_dir, cfg.alerts, self._decoded, self.hub.watching)
+        self.indexer = Indexer(cfg.data_dir, cfg.alerts, self._decoded, self.hub.watching,
+                               cfg.decode_workers)
+        self._decode_lock: IO[Any] | None = None
         active = [(a.event.vehicle, a.event.rule) for a in self.store.active_alerts()]
         self.offline_alerts = OfflineAlerts(cfg.alerts, active) if cfg.alerts else None
         self.alerts_raised = 0
@@ -215,6 +218,12 @@ class Receiver:
         """Listen (and serve HTTP when configured); resume decoding where it stopped."""
         ctx = self.ssl_context()
         self.catalog.all_offline()
+        if self.cfg.decode:
+            try:  # a killed receiver's lock is gone with it
+                self._decode_lock = take_lock(self.cfg.data_dir, LOCK_WAIT_S)
+            except BlockingIOError:
+                raise ConfigError(f"{self.cfg.data_dir}: another receiver decodes in this "
+                                  "directory; give each its own --data") from None
         if self.cfg.decode:  # before any car connects: the scan has the stores to itself
             n = self.indexer.resume(await asyncio.to_thread(self._undecoded),
                                     await asyncio.to_thread(self.store.all_progress))
@@ -277,6 +286,8 @@ class Receiver:
         if self._tasks:
             await asyncio.wait(self._tasks, timeout=5)
         await self.indexer.stop()
+        if self._decode_lock is not None:
+            self._decode_lock.close()
         self.store.close()
         self.catalog.close()
 

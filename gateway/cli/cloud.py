@@ -34,7 +34,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
         heartbeat_s=args.heartbeat, handshake_timeout_s=args.handshake_timeout,
         max_vehicle_bytes=int(args.max_vehicle_mb * 2**20) if args.max_vehicle_mb else None,
         prompt=args.prompt, http_host=http_host, http_port=http_port,
-        decode=not args.no_decode,
+        decode=not args.no_decode, decode_workers=args.decode_workers,
         alerts=load_alerts(Path(args.alerts)) if args.alerts else default_alerts(),
         api_tokens=load_api_tokens(Path(args.api_tokens)) if args.api_tokens else None,
         http_rate=args.http_rate,
@@ -102,6 +102,9 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
                    "MCAP copies are kept either way)")
     s.add_argument("--http-rate", type=float, default=50.0, metavar="N",
                    help="API requests per second per caller (bursts of 4N; default 50)")
+    s.add_argument("--decode-workers", type=int, default=1, metavar="N",
+                   help="decode worker processes (default 1; one decodes ~100 reference cars "
+                   "per core, docs/PERFORMANCE.md); vehicles are spread over them")
     s.add_argument("--no-decode", action="store_true",
                    help="store the copies only: no decoded store, live stream or alerts")
     s.add_argument("--heartbeat", type=float, default=20.0, metavar="S",

@@ -159,3 +159,65 @@ def test_a_garbled_segment_stops_its_decoding_not_the_others(tmp_path, segment):
         assert good.done and good.records > 0
     finally:
         decoder.close()
+
+
+def test_several_workers_share_the_vehicles_and_the_store(tmp_path, segment):
+    vehicles = [f"car{i}" for i in range(5)]
+    for v in vehicles:
+        path = tmp_path / v / KEY
+        path.parent.mkdir(parents=True)
+        path.write_bytes(segment)
+    results: list[JobResult] = []
+
+    async def main() -> None:
+        ix = Indexer(tmp_path, None, results.append, workers=3)
+        try:
+            for step in range(1, 5):
+                for v in vehicles:
+                    ix.notify(v, KEY, len(segment) * step // 4)
+                await asyncio.sleep(0.05)
+            for _ in range(600):
+                if ix.idle:
+                    break
+                await asyncio.sleep(0.05)
+            assert ix.idle
+        finally:
+            await ix.stop()
+
+    asyncio.run(main())
+    by_vehicle: dict[str, set[int]] = {}
+    for r in results:
+        by_vehicle.setdefault(r.vehicle, set()).add(r.worker_pid)
+    assert all(len(pids) == 1 for pids in by_vehicle.values())  # a vehicle stays in one
+    assert len({p for pids in by_vehicle.values() for p in pids}) > 1  # spread over several
+    store = SqliteStore(tmp_path)
+    try:
+        want = mcap_power(tmp_path / "car0" / KEY)
+        for v in vehicles:
+            s = store.series(v, "/power/bus", "power_w", max_points=100_000)
+            assert list(zip(s.t_ns, s.values, strict=True)) == want
+    finally:
+        store.close()
+
+
+def test_a_second_receiver_on_the_same_directory_is_refused(tmp_path, monkeypatch):
+    import cloud.receiver as receiver_module
+    from cloud.receiver import Receiver, ReceiverConfig
+
+    monkeypatch.setattr(receiver_module, "LOCK_WAIT_S", 0.2)
+
+    async def main() -> None:
+        first = Receiver(ReceiverConfig(tmp_path))
+        await first.start()
+        try:
+            second = Receiver(ReceiverConfig(tmp_path))
+            with pytest.raises(ConfigError, match="another receiver decodes"):
+                await second.start()
+            await second.stop()
+        finally:
+            await first.stop()
+        again = Receiver(ReceiverConfig(tmp_path))  # the lock went with the first
+        await again.start()
+        await again.stop()
+
+    asyncio.run(main())

@@ -40,7 +40,7 @@ if not CHROMIUM.exists():
 
 @pytest.fixture(scope="module")
 def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
-    """A receiver with tokens and a car shipping to it for ~45 s."""
+    """A receiver with tokens and a car shipping to it for 25 s."""
     tmp = tmp_path_factory.mktemp("dash")
     tokens = tmp / "api.toml"
     tokens.write_text(f'[viewers]\npits = "{VIEWER}"\n[operators]\nchief = "{OPERATOR}"\n')
@@ -56,7 +56,7 @@ def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
         started = json.loads(server.stdout.readline())
         port = started["listen"].rsplit(":", 1)[1]
         car = subprocess.Popen([*cmd, "run", "--mock", "--data", str(tmp / "car"), "--cloud",
-                                f"127.0.0.1:{port}", "--duration", "45"],
+                                f"127.0.0.1:{port}", "--duration", "25"],
                                stdout=subprocess.DEVNULL, stderr=car_log)
         yield {"base": f"http://127.0.0.1:{started['http']}", "car": car, "tmp": tmp}
     finally:
