@@ -74,6 +74,7 @@ class ApiSettings:
     tokens: ApiTokens | None = None  # None: loopback only, every caller is an operator
     rate: RateLimit = field(default_factory=RateLimit)
     max_body: int = MAX_BODY
+    lap_gate: tuple[float, float, float] | None = None  # the track's (lat, lon, radius_m)
 
 
 def json_response(body: Any, status: int = 200, headers: Mapping[str, str] | None = None
@@ -317,10 +318,12 @@ class Api:
         hi = _int("to_ns", q["to_ns"], *INT64) if "to_ns" in q else None
         if ("gate_lat" in q) != ("gate_lon" in q):
             raise ApiError(400, "gate_lat: give gate_lat and gate_lon together")
+        track = self.settings.lap_gate  # the receiver's --lap-gate, if any
         gate = (_float("gate_lat", q["gate_lat"], -90, 90),
-                _float("gate_lon", q["gate_lon"], -180, 180)) if "gate_lat" in q else None
+                _float("gate_lon", q["gate_lon"], -180, 180)) if "gate_lat" in q else \
+            (track[:2] if track else None)
         radius = _float("radius_m", q["radius_m"], 1, 1000) if "radius_m" in q \
-            else DEFAULT_RADIUS_M
+            else (track[2] if track else DEFAULT_RADIUS_M)
         store = self.service.store
 
         def pairs(topic: str, field: str, a: int | None, b: int | None

@@ -117,6 +117,7 @@ class ReceiverConfig:
     http_rate: float = 50.0  # requests/s per caller (bursts of 4x)
     live_queue: int = DEFAULT_QUEUE  # messages a live client may fall behind before it is dropped
     decoded_retention_s: float | None = None  # series points older than this are dropped
+    lap_gate: tuple[float, float, float] | None = None  # start/finish (lat, lon, radius_m)
 
 
 @dataclass
@@ -251,7 +252,8 @@ class Receiver:
 
     async def _start_http(self, ctx: ssl.SSLContext | None) -> None:
         cfg = self.cfg
-        settings = ApiSettings(cfg.api_tokens, RateLimit(cfg.http_rate, 4 * cfg.http_rate))
+        settings = ApiSettings(cfg.api_tokens, RateLimit(cfg.http_rate, 4 * cfg.http_rate),
+                               lap_gate=cfg.lap_gate)
         # keepalive_timeout: an unfinished request (an HTTP/0.9 line, a client gone
         # quiet) would hold its connection for aiohttp's default of an hour
         self._runner = web.AppRunner(Api(self, settings).app(), access_log=None,

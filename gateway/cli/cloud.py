@@ -21,6 +21,20 @@ log = logging.getLogger(__name__)
 DEFAULT_DATA = "cloud-data"
 
 
+def lap_gate(text: str) -> tuple[float, float, float]:
+    """``LAT,LON[,RADIUS_M]`` of ``--lap-gate``."""
+    parts = text.split(",")
+    try:
+        nums = [float(x) for x in parts]
+    except ValueError:
+        nums = []
+    if len(nums) not in (2, 3) or not (-90 <= nums[0] <= 90 and -180 <= nums[1] <= 180) \
+            or (len(nums) == 3 and not 1 <= nums[2] <= 1000):
+        raise argparse.ArgumentTypeError(f"{text!r}: give LAT,LON or LAT,LON,RADIUS_M "
+                                         "(degrees; a radius of 1 to 1000 m)")
+    return nums[0], nums[1], nums[2] if len(nums) == 3 else 15.0
+
+
 def cmd_serve(args: argparse.Namespace) -> int:
     """Run the receiver until SIGINT/SIGTERM."""
     host, port = args.listen
@@ -35,6 +49,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
         max_vehicle_bytes=int(args.max_vehicle_mb * 2**20) if args.max_vehicle_mb else None,
         prompt=args.prompt, http_host=http_host, http_port=http_port,
         decode=not args.no_decode, decode_workers=args.decode_workers,
+        lap_gate=args.lap_gate,
         alerts=load_alerts(Path(args.alerts)) if args.alerts else default_alerts(),
         api_tokens=load_api_tokens(Path(args.api_tokens)) if args.api_tokens else None,
         http_rate=args.http_rate,
@@ -102,6 +117,9 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
                    "MCAP copies are kept either way)")
     s.add_argument("--http-rate", type=float, default=50.0, metavar="N",
                    help="API requests per second per caller (bursts of 4N; default 50)")
+    s.add_argument("--lap-gate", type=lap_gate, metavar="LAT,LON[,RADIUS_M]",
+                   help="the track's start/finish line for the dashboard's laps (a circle "
+                   "around it, default radius 15 m; default: the session's first position)")
     s.add_argument("--decode-workers", type=int, default=1, metavar="N",
                    help="decode worker processes (default 1; one decodes ~100 reference cars "
                    "per core, docs/PERFORMANCE.md); vehicles are spread over them")

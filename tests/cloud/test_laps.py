@@ -79,3 +79,21 @@ def test_laps_over_the_api(drive):  # noqa: F811
             assert r.status == 400 and named in (await r.json())["error"]
 
     with_api(drive[0], go)
+
+
+def test_the_receivers_lap_gate_is_the_default(drive):  # noqa: F811
+    from cloud.api import ApiSettings
+    from cloud.auth import RateLimit
+    from gateway.cli.cloud import lap_gate
+
+    far = lap_gate("22.6,114.1,50")  # nowhere near the track: no laps
+    assert far == (22.6, 114.1, 50.0)
+    with pytest.raises(Exception, match="LAT,LON"):
+        lap_gate("north")
+
+    async def go(client, rx):
+        body = await (await client.get(f"/api/v1/vehicles/{VEHICLE}/laps")).json()
+        assert body["gate"] == {"lat": 22.6, "lon": 114.1, "radius_m": 50.0}
+        assert body["laps"] == []
+
+    with_api(drive[0], go, settings=ApiSettings(rate=RateLimit(1e6, 1e6), lap_gate=far))
