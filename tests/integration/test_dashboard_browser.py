@@ -120,6 +120,14 @@ class Watched:
         self.context.close()
 
 
+def _known(base: str) -> bool:
+    """The car is in the cloud with a position (its page has something to show)."""
+    import urllib.request
+
+    with urllib.request.urlopen(f"{base}/api/v1/vehicles", timeout=5) as r:
+        return any(v["id"] == VEHICLE and "/gps/fix" in v["latest"] for v in json.load(r))
+
+
 def _field(page: Any, name: str) -> str:
     return page.locator(f'[data-field="{name}"]').first.inner_text().strip()
 
@@ -200,3 +208,53 @@ def test_a_viewer_cannot_send_prompts(stack, browser):
     send = w.page.locator("#prompt-send")
     assert send.count() == 0 or not send.is_visible() or send.is_disabled()
     w.close()
+
+
+@pytest.mark.soak
+def test_the_car_page_holds_its_memory_flat_for_an_hour(tmp_path, browser):
+    """`make soak`: the car page open with the 30-minute window while a car drives for
+    SUNGATE_DASHBOARD_SOAK_S (default an hour); the JS heap must not grow."""
+    seconds = float(os.environ.get("SUNGATE_DASHBOARD_SOAK_S", "3600"))
+    cmd = [sys.executable, "-m", "gateway.cli"]
+    with open(tmp_path / "cloud.log", "wb") as log, open(tmp_path / "car.log", "wb") as car_log:
+        server = subprocess.Popen([*cmd, "cloud", "serve", "--listen", "127.0.0.1:0", "--data",
+                                   str(tmp_path / "cloud"), "--http", "127.0.0.1:0"],
+                                  stdout=subprocess.PIPE, stderr=log, text=True)
+        car = None
+        try:
+            started = json.loads(server.stdout.readline())
+            car = subprocess.Popen([*cmd, "run", "--mock", "--data", str(tmp_path / "car"),
+                                    "--cloud", started["listen"], "--duration",
+                                    str(seconds + 60)], stdout=subprocess.DEVNULL,
+                                   stderr=car_log)
+            base = f"http://127.0.0.1:{started['http']}"
+            _wait(lambda: _known(base), 30, "the car never reached the cloud")
+            w = Watched(browser, base, {"width": 1280, "height": 900})
+            w.page.goto(f"{base}/vehicles/{VEHICLE}")
+            w.page.click("#window-30")
+            cdp = w.context.new_cdp_session(w.page)
+            cdp.send("Performance.enable")
+
+            def heap_mb() -> float:
+                cdp.send("HeapProfiler.collectGarbage")
+                metrics = {m["name"]: m["value"] for m in
+                           cdp.send("Performance.getMetrics")["metrics"]}
+                return metrics["JSHeapUsedSize"] / 2**20
+
+            time.sleep(min(120.0, seconds / 4))  # the window fills, the caches settle
+            samples = []
+            end = time.monotonic() + seconds
+            while time.monotonic() < end:
+                samples.append(heap_mb())
+                time.sleep(max(1.0, seconds / 60))
+            third = max(1, len(samples) // 3)
+            first, last = sum(samples[:third]) / third, sum(samples[-third:]) / third
+            print(f"JS heap: {first:.1f} MB -> {last:.1f} MB over {seconds:.0f} s "
+                  f"(min {min(samples):.1f}, max {max(samples):.1f})")
+            assert last < first * 1.25 + 2.0, samples
+            w.close()
+        finally:
+            for p in (car, server):
+                if p is not None and p.poll() is None:
+                    p.terminate()
+                    p.wait(20)
