@@ -18,8 +18,10 @@ venv: $(STAMP)
 demo: $(STAMP)
 	$(VENV)/bin/sungate demo
 
+# Two workers (pytest-xdist): most tests wait on real processes and sockets, and CI has
+# two cores; the suite takes ~6 minutes instead of ~9.
 test: $(STAMP) browser
-	$(PY) -m pytest -q -m "not soak"
+	$(PY) -m pytest -q -n 2 -m "not soak"
 
 # The dashboard's browser tests drive Debian's Chromium; install it where we may (root,
 # apt), else the tests say why they are skipped.
@@ -32,7 +34,7 @@ browser:
 
 # The fast loop: unit tests only (no integration, no long computations, no soak).
 check: $(STAMP)
-	$(PY) -m pytest -q -m "not soak and not integration and not slow"
+	$(PY) -m pytest -q -n 2 -m "not soak and not integration and not slow"
 
 soak: $(STAMP)
 	$(PY) -m pytest -q -m soak
