@@ -6,7 +6,7 @@ STAMP  := $(VENV)/.installed-test
 
 CHROMIUM ?= /usr/bin/chromium
 
-.PHONY: venv demo test check soak bench lint clean browser
+.PHONY: venv demo test check soak bench lint clean system-packages
 
 $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -20,19 +20,21 @@ demo: $(STAMP)
 
 # Two workers (pytest-xdist): most tests wait on real processes and sockets, and CI has
 # two cores; the suite takes ~6 minutes instead of ~9.
-test: $(STAMP) browser
+test: $(STAMP) system-packages
 	$(PY) -m pytest -q -n 2 -m "not soak"
 
-# The dashboard's browser tests drive Debian's Chromium; install it where we may (root,
-# apt), else the tests say why they are skipped.
-browser:
-	@test -x $(CHROMIUM) || { [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null && \
-	  { DEBIAN_FRONTEND=noninteractive apt-get install -y -q chromium >/dev/null 2>&1 || \
+# Real parts in the tests: the dashboard's browser tests drive Debian's Chromium, the
+# decoded store's run on a PostgreSQL server of their own. Install them where we may (root,
+# apt); elsewhere those tests say why they skip.
+system-packages:
+	@missing=""; test -x $(CHROMIUM) || missing="chromium"; \
+	ls /usr/lib/postgresql/*/bin/initdb >/dev/null 2>&1 || missing="$$missing postgresql"; \
+	[ -z "$$missing" ] || { [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null && \
+	  { DEBIAN_FRONTEND=noninteractive apt-get install -y -q $$missing >/dev/null 2>&1 || \
 	    { apt-get update -q >/dev/null 2>&1 && \
-	      DEBIAN_FRONTEND=noninteractive apt-get install -y -q chromium >/dev/null 2>&1; }; }; } || \
-	  echo "make: $(CHROMIUM) is missing and could not be installed: browser tests will skip"
+	      DEBIAN_FRONTEND=noninteractive apt-get install -y -q $$missing >/dev/null 2>&1; }; }; } || \
+	  echo "make: could not install$$missing: the tests that need it will skip"
 
-# The fast loop: unit tests only (no integration, no long computations, no soak).
 check: $(STAMP)
 	$(PY) -m pytest -q -n 2 -m "not soak and not integration and not slow"
 

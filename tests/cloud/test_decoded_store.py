@@ -3,6 +3,7 @@ PostgreSQL to ``BACKENDS`` and the same tests run on it)."""
 
 from __future__ import annotations
 
+import re
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
@@ -13,14 +14,37 @@ from hypothesis import strategies as st
 from cloud.alerts import AlertEvent
 from cloud.decoded_sqlite import SqliteStore
 from cloud.decoded_store import Decoded, DecodedStore, NotFound, Progress, numeric_fields
+from tests.pg_server import new_database, postgres
 
-BACKENDS: dict[str, Callable[[Path], DecodedStore]] = {"sqlite": SqliteStore}
 SEG = "s1/seg-000001.mcap"
+
+
+@pytest.fixture(scope="session")
+def pg_url() -> Iterator[str]:
+    pytest.importorskip("psycopg", reason="psycopg is not installed (a runtime dependency)")
+    with postgres() as url:
+        yield url
+
+
+def _sqlite(request: pytest.FixtureRequest, tmp_path: Path) -> DecodedStore:
+    return SqliteStore(tmp_path)
+
+
+def _postgres(request: pytest.FixtureRequest, tmp_path: Path) -> DecodedStore:
+    from cloud.decoded_pg import PostgresStore
+
+    url = request.getfixturevalue("pg_url")
+    name = "t_" + re.sub(r"[^a-z0-9]", "_", request.node.name.lower())[:50]
+    return PostgresStore(new_database(url, name))
+
+
+BACKENDS: dict[str, Callable[[pytest.FixtureRequest, Path], DecodedStore]] = {
+    "sqlite": _sqlite, "postgres": _postgres}
 
 
 @pytest.fixture(params=sorted(BACKENDS))
 def store(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[DecodedStore]:
-    s = BACKENDS[request.param](tmp_path)
+    s = BACKENDS[request.param](request, tmp_path)
     yield s
     s.close()
 
@@ -101,32 +125,29 @@ def test_not_found_names_what(store):
 @given(ts=st.lists(st.integers(-10**6, 10**6), min_size=1, max_size=300, unique=True),
        n=st.integers(1, 50), lo=st.none() | st.integers(-10**6, 10**6),
        span=st.none() | st.integers(0, 2 * 10**6))
-def test_series_matches_brute_force(tmp_path_factory, ts, n, lo, span):
-    store = SqliteStore(tmp_path_factory.mktemp("s"))
-    try:
-        pts = {t: float(t % 97) for t in ts}
-        store.commit("car1", SEG, Progress(1, len(ts)), [bus(t, v) for t, v in pts.items()])
-        hi = None if lo is None or span is None else lo + span
-        inside = sorted((t, v) for t, v in pts.items()
-                        if (lo is None or t >= lo) and (hi is None or t <= hi))
-        if not inside:
-            s = store.series("car1", "/power/bus", "power_w", lo, hi, n)
-            assert s.t_ns == [] and s.values == []
-            return
+def test_series_matches_brute_force(store, ts, n, lo, span):
+    store.clear()  # one store for every example
+    pts = {t: float(t % 97) for t in ts}
+    store.commit("car1", SEG, Progress(1, len(ts)), [bus(t, v) for t, v in pts.items()])
+    hi = None if lo is None or span is None else lo + span
+    inside = sorted((t, v) for t, v in pts.items()
+                    if (lo is None or t >= lo) and (hi is None or t <= hi))
+    if not inside:
         s = store.series("car1", "/power/bus", "power_w", lo, hi, n)
-        if len(inside) <= n:
-            assert not s.bucketed and list(zip(s.t_ns, s.values, strict=True)) == inside
-            return
-        assert s.bucketed and len(s.t_ns) <= n and sum(s.count) == len(inside)
-        start = inside[0][0] if lo is None else lo
-        end = inside[-1][0] if hi is None else hi
-        assert s.bucket_ns * n >= end - start + 1
-        for t, mean, mn, mx, c in zip(s.t_ns, s.values, s.min, s.max, s.count, strict=True):
-            vals = [v for tt, v in inside if t <= tt < t + s.bucket_ns]
-            assert (len(vals), min(vals), max(vals)) == (c, mn, mx)
-            assert mean == pytest.approx(sum(vals) / c)
-    finally:
-        store.close()
+        assert s.t_ns == [] and s.values == []
+        return
+    s = store.series("car1", "/power/bus", "power_w", lo, hi, n)
+    if len(inside) <= n:
+        assert not s.bucketed and list(zip(s.t_ns, s.values, strict=True)) == inside
+        return
+    assert s.bucketed and len(s.t_ns) <= n and sum(s.count) == len(inside)
+    start = inside[0][0] if lo is None else lo
+    end = inside[-1][0] if hi is None else hi
+    assert s.bucket_ns * n >= end - start + 1
+    for t, mean, mn, mx, c in zip(s.t_ns, s.values, s.min, s.max, s.count, strict=True):
+        vals = [v for tt, v in inside if t <= tt < t + s.bucket_ns]
+        assert (len(vals), min(vals), max(vals)) == (c, mn, mx)
+        assert mean == pytest.approx(sum(vals) / c)
 
 
 def test_alert_events_and_the_active_ones(store):
