@@ -21,6 +21,13 @@ log = logging.getLogger(__name__)
 DEFAULT_DATA = "cloud-data"
 
 
+def workers(text: str) -> int:
+    """A count of worker processes, 1 to 64."""
+    if not text.isdigit() or not 1 <= int(text) <= 64:
+        raise argparse.ArgumentTypeError(f"{text!r}: give a number of workers from 1 to 64")
+    return int(text)
+
+
 def lap_gate(text: str) -> tuple[float, float, float]:
     """``LAT,LON[,RADIUS_M]`` of ``--lap-gate``."""
     parts = text.split(",")
@@ -103,9 +110,9 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     s.add_argument("--tokens", metavar="F", help='TOML file: [vehicles] car1 = "s3cret"; '
                    "a vehicle not listed or with the wrong token is refused")
     s.add_argument("--http", type=host_port, metavar="HOST:PORT",
-                   help="serve the HTTP API v1 (/api/v1/..., OpenAPI at "
-                   "/api/v1/openapi.json), the live WebSocket and /metrics; loopback only "
-                   "unless --api-tokens and TLS are given")
+                   help="serve the pit-crew dashboard (/), the HTTP API v1 (/api/v1/..., "
+                   "OpenAPI at /api/v1/openapi.json), the live WebSocket and /metrics; "
+                   "loopback only unless --api-tokens and TLS are given")
     s.add_argument("--api-tokens", metavar="F", help='TOML file: [viewers] name = "token", '
                    '[operators] name = "token"; sent as Authorization: Bearer TOKEN. '
                    "Viewers read; operators also send commands")
@@ -120,7 +127,7 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     s.add_argument("--lap-gate", type=lap_gate, metavar="LAT,LON[,RADIUS_M]",
                    help="the track's start/finish line for the dashboard's laps (a circle "
                    "around it, default radius 15 m; default: the session's first position)")
-    s.add_argument("--decode-workers", type=int, default=1, metavar="N",
+    s.add_argument("--decode-workers", type=workers, default=1, metavar="N",
                    help="decode worker processes (default 1; one decodes ~100 reference cars "
                    "per core, docs/PERFORMANCE.md); vehicles are spread over them")
     s.add_argument("--no-decode", action="store_true",
