@@ -28,10 +28,14 @@ def uplink_overrides(args: argparse.Namespace) -> dict[str, Any]:
     out: dict[str, Any] = {}
     cloud = getattr(args, "cloud", None)
     if cloud:
+        first, *more = [x.strip() for x in cloud.split(",")]
         try:
-            out["uplink.host"], out["uplink.port"] = parse_host_port(cloud)
+            out["uplink.host"], out["uplink.port"] = parse_host_port(first)
+            for item in more:
+                parse_host_port(item)
         except ValueError:
-            raise UsageError(f"--cloud {cloud!r}: expected HOST:PORT") from None
+            raise UsageError(f"--cloud {cloud!r}: expected HOST:PORT[,HOST:PORT...]") from None
+        out["uplink.alternates"] = ",".join(more)
     for opt, key in (("token", "uplink.token"), ("cafile", "uplink.cafile"),
                      ("drain_timeout", "uplink.drain_timeout_s")):
         if getattr(args, opt, None) is not None:

@@ -82,6 +82,9 @@ class UplinkConfig:
     # the cloud receiver (docs/protocols/uplink.md); empty: no uplink (--cloud overrides)
     host: str = ""
     port: int = 7700  # the cloud receiver's port (--cloud overrides)
+    # more receivers of the same cloud, tried in turn when one is unreachable:
+    # "HOST:PORT,HOST:PORT" (--cloud HOST:PORT,HOST:PORT,... sets host, port and these)
+    alternates: str = ""
     token: str = ""  # the vehicle's token (--token)
     cafile: str = ""  # pin the cloud's CA (implies TLS); plaintext only to loopback
     tls: bool = False  # TLS with the system CAs; plaintext only to loopback
@@ -223,8 +226,20 @@ def _validate(cfg: CarConfig) -> CarConfig:
     return cfg
 
 
+def alternates(u: UplinkConfig, src: str = "uplink") -> tuple[tuple[str, int], ...]:
+    """``uplink.alternates`` as (host, port) pairs; ConfigError names a bad one."""
+    out = []
+    for item in filter(None, (x.strip() for x in u.alternates.split(","))):
+        try:
+            out.append(parse_host_port(item))
+        except ValueError:
+            raise ConfigError(f"{src}: uplink.alternates: {item!r} is not HOST:PORT") from None
+    return tuple(out)
+
+
 def _validate_uplink(u: UplinkConfig, src: str) -> None:
-    """``[uplink]``: port, timers and window in range."""
+    """``[uplink]``: port, alternates, timers and window in range."""
+    alternates(u, src)
     if not 0 < u.port < 65536:
         raise ConfigError(f"{src}: uplink.port = {u.port}; must be 1..65535")
     if not 1 <= u.heartbeat_s <= 3600:

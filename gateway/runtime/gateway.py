@@ -24,7 +24,7 @@ from gateway.mcaplog.repair import RepairReport, recover_torn
 from gateway.mcaplog.retention import Retention
 from gateway.mcaplog.sink import McapSink
 from gateway.runtime.commands import CommandHandler
-from gateway.runtime.config import CarConfig
+from gateway.runtime.config import CarConfig, alternates
 from gateway.runtime.log_channel import RecordLogHandler
 from gateway.runtime.systemd import Notifier
 from gateway.runtime.twin_sink import TWIN_CAR_METADATA
@@ -279,7 +279,8 @@ class Gateway:
                                   u.server_hostname or None, u.client_cert or None,
                                   u.client_key or None, u.heartbeat_s, u.window_bytes,
                                   u.rate_bytes_s, compression=u.compression,
-                                  compression_level=u.compression_level, recode=u.recode)
+                                  compression_level=u.compression_level, recode=u.recode,
+                                  alternates=alternates(u))
         logger = self.logger
         client = UplinkClient(settings, self.data_dir, str(self.vehicle_id),
                               live_states=logger.segment_states if logger else list,

@@ -76,6 +76,13 @@ class UplinkSettings:
     bulk_level: int = p.DEFAULT_BULK_LEVEL  # zstd level of the catch-up stream
     bulk_threshold_bytes: int = 1 << 20  # this far behind (all segments): the bulk stream
     recode: bool = True  # send zstd MCAP chunks as their content (APPEND_CODED)
+    # more receivers of the same destination, tried in turn when one cannot be reached
+    alternates: tuple[tuple[str, int], ...] = ()
+
+    @property
+    def endpoints(self) -> list[tuple[str, int]]:
+        """Every receiver of the destination, the first one first."""
+        return [(self.host, self.port), *self.alternates]
 
     def ssl_context(self) -> ssl.SSLContext | None:
         """The client TLS context (pinned CA, host name checked), or None for plaintext."""
@@ -92,9 +99,10 @@ class UplinkSettings:
                     raise ConfigError(f"uplink client certificate {self.client_cert}: "
                                       f"cannot load: {exc}") from None
             return ctx
-        if not is_loopback(self.host):
-            raise ConfigError(f"uplink to {self.host}: plaintext is allowed only to loopback; "
-                              "give a cafile (or tls = true)")
+        for host, _ in self.endpoints:
+            if not is_loopback(host):
+                raise ConfigError(f"uplink to {host}: plaintext is allowed only to loopback; "
+                                  "give a cafile (or tls = true)")
         return None
 
 
@@ -134,6 +142,8 @@ class UplinkClient:
     _refill_t: float = 0.0
     _coder: McapCoder = field(default_factory=McapCoder)
     _compression: str = ""  # of the current connection
+    _endpoint_index: int = 0  # which of settings.endpoints is tried (or connected) now
+    _endpoint: tuple[str, int] = ("", 0)
     _wire_bytes: int = 0  # APPEND frames as sent (after compression)
     _data_bytes: int = 0  # segment bytes those frames carried
 
@@ -142,6 +152,7 @@ class UplinkClient:
                                   self.settings.bulk_threshold_bytes)
         self.settings.ssl_context()  # fail early on a bad CA or a plaintext remote
         self.vehicle_dir = Path(self.data_dir) / self.vehicle_id
+        self._endpoint = self.settings.endpoints[0]
         self._publish_status()
 
     # -- threads' API ------------------------------------------------------------------
@@ -226,14 +237,18 @@ class UplinkClient:
         self._wake = asyncio.Event()
         s = self.settings
         backoff = Backoff(s.backoff_initial_s, s.backoff_cap_s, jitter=0.5)
+        endpoints = s.endpoints
+        failed_in_turn = 0  # receivers that failed since one last worked
         while not self._stopping:
             healthy = [False]
+            host, port = self._endpoint = endpoints[self._endpoint_index]
+            connections = self._connections
             try:
                 await self._connection(healthy)
             except (OSError, EOFError, ssl.SSLError, ProtocolError, TimeoutError,
                     asyncio.IncompleteReadError) as exc:
                 self._last_error = f"{type(exc).__name__}: {exc}"
-                log.warning("uplink to %s:%d: %s", s.host, s.port, self._last_error)
+                log.warning("uplink to %s:%d: %s", host, port, self._last_error)
             except ConfigError as exc:
                 self._last_error = str(exc)
                 log.error("uplink: %s", exc)
@@ -243,6 +258,13 @@ class UplinkClient:
                 break
             if healthy[0] or self.session.healthy:
                 backoff.reset()
+            if self._connections > connections:  # it answered: the same receiver again
+                failed_in_turn = 0
+            else:  # the next receiver of the destination, at once while some are untried
+                failed_in_turn += 1
+                self._endpoint_index = (self._endpoint_index + 1) % len(endpoints)
+                if len(endpoints) > 1 and failed_in_turn % len(endpoints):
+                    continue
             delay = backoff.next_delay()
             with contextlib.suppress(TimeoutError):
                 async with asyncio.timeout(delay):
@@ -258,9 +280,10 @@ class UplinkClient:
         s = self.settings
         ctx = s.ssl_context()
         await asyncio.to_thread(self._rescan)  # hashing a backlog is slow: before connecting
+        host, port = self._endpoint
         async with asyncio.timeout(s.connect_timeout_s):
             reader, writer = await asyncio.open_connection(
-                s.host, s.port, ssl=ctx, server_hostname=(s.server_hostname or s.host) if ctx
+                host, port, ssl=ctx, server_hostname=(s.server_hostname or host) if ctx
                 else None, ssl_handshake_timeout=s.connect_timeout_s if ctx else None)
         enc: p.FrameEncoder | None = None
         dec = p.FrameDecoder(s.max_frame)
@@ -286,7 +309,7 @@ class UplinkClient:
             self._publish_status()
             heartbeat = min(s.heartbeat_s, welcome.heartbeat_s)
             out_max = min(welcome.max_frame, s.max_frame)
-            log.info("uplink connected to %s:%d (%s)%s", s.host, s.port, welcome.server,
+            log.info("uplink connected to %s:%d (%s)%s", host, port, welcome.server,
                      f"; prompt: {welcome.prompt}" if welcome.prompt else "")
             tasks = [asyncio.create_task(self._receive(reader, writer, enc, dec, heartbeat)),
                      asyncio.create_task(self._ship(writer, enc, out_max, coded)),
@@ -461,7 +484,7 @@ class UplinkClient:
     # -- status ------------------------------------------------------------------------
 
     def _publish_status(self) -> None:
-        st = {"configured": True, "server": f"{self.settings.host}:{self.settings.port}",
+        st = {"configured": True, "server": "{}:{}".format(*self._endpoint),
               **self.session.status(),
               "reconnects": max(0, self._connections - 1),
               "connections": self._connections,

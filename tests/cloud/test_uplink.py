@@ -350,7 +350,16 @@ def test_uplink_config_and_cli_overrides():
     args = build_parser().parse_args(["run", "--cloud", "127.0.0.1:9", "--token", "T",
                                       "--drain-timeout", "5"])
     assert uplink_overrides(args) == {"uplink.host": "127.0.0.1", "uplink.port": 9,
-                                       "uplink.token": "T", "uplink.drain_timeout_s": 5.0}
+                                       "uplink.alternates": "", "uplink.token": "T",
+                                       "uplink.drain_timeout_s": 5.0}
+    args = build_parser().parse_args(["run", "--cloud", "127.0.0.1:9,127.0.0.2:10"])
+    assert uplink_overrides(args) == {"uplink.host": "127.0.0.1", "uplink.port": 9,
+                                       "uplink.alternates": "127.0.0.2:10"}
+    cfg = config.parse('[uplink]\nhost = "127.0.0.1"\nalternates = "127.0.0.2:7700, '
+                       '[::1]:7701"\n', "car.toml")
+    assert config.alternates(cfg.uplink) == (("127.0.0.2", 7700), ("::1", 7701))
+    with pytest.raises(ConfigError, match=r"uplink\.alternates: 'nope'"):
+        config.parse('[uplink]\nalternates = "127.0.0.2:1,nope"\n', "car.toml")
     with pytest.raises(UsageError, match="HOST:PORT"):
         uplink_overrides(argparse.Namespace(cloud="nowhere"))
     with pytest.raises(ConfigError, match="plaintext"):
@@ -543,3 +552,48 @@ def test_cancel_all_ends_tasks_that_survive_a_cancel():
         return task.cancelled(), lives[0], w.transport.aborted
 
     assert asyncio.run(main()) == (True, 3, True)
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def test_receivers_of_one_destination_are_tried_in_turn(tmp_path, clients, car_dir):
+    """--cloud A,B: with A down the car ships to B; when B goes too, back to A."""
+    dead = _free_port()  # nobody listens here
+    log = FakeLog(car_dir)
+    seg = log.new_segment()
+    log.grow(seg, 5000)
+    b_dir, a_dir = tmp_path / "cloud-b", tmp_path / "cloud-a"
+    b = ReceiverThread(receiver_config(b_dir)).start()
+    try:
+        client = clients.start(dead, car_dir, log, alternates=(("127.0.0.1", b.port),))
+        copy = b_dir / VEHICLE / log.session / seg.name
+        assert wait_for(lambda: copy.exists() and copy.stat().st_size == 5000, 10), \
+            client.status()
+        assert client.status()["server"] == f"127.0.0.1:{b.port}"
+    finally:
+        b.stop()
+    # B is gone; A comes up on the first address: the car goes back to it, in turn
+    a = ReceiverThread(receiver_config(a_dir, port=dead)).start()
+    try:
+        log.grow(seg, 3000)
+        log.seal(seg)
+        assert client.drain(20), client.status()
+        assert client.status()["server"] == f"127.0.0.1:{dead}"
+        assert sha(a_dir / VEHICLE / log.session / seg.name) == sha(seg)
+    finally:
+        a.stop()
+
+
+def test_alternates_must_be_loopback_in_plaintext():
+    from gateway.core.errors import ConfigError
+    from gateway.uplink.client import UplinkSettings
+
+    with pytest.raises(ConfigError, match=r"cloud\.example\.org"):
+        UplinkSettings("127.0.0.1", 7700, alternates=(("cloud.example.org", 7700),)
+                       ).ssl_context()
