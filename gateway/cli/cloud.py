@@ -11,6 +11,7 @@ from pathlib import Path
 from cloud import commands
 from cloud.alerts import default_alerts, load_alerts
 from cloud.auth import load_api_tokens
+from cloud.export import export
 from cloud.receiver import ReceiverConfig, load_tokens, serve
 from cloud.reindex import reindex
 from gateway.cli.arguments import host_port
@@ -71,6 +72,13 @@ def cmd_reindex(args: argparse.Namespace) -> int:
     """Rebuild the decoded store; print what was decoded as JSON."""
     alerts = load_alerts(Path(args.alerts)) if args.alerts else default_alerts()
     print(json.dumps(reindex(Path(args.data), alerts).to_json_obj()))
+    return 0
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    """Copy a vehicle's segments out; print what was written as JSON."""
+    report = export(Path(args.data), args.vehicle, Path(args.out_dir))
+    print(json.dumps(report.to_json_obj()))
     return 0
 
 
@@ -149,6 +157,17 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     s.add_argument("--data", required=True, metavar="DIR", help="the receiver's --data")
     s.add_argument("--alerts", metavar="F", help="the alert rules to evaluate (as serve)")
     s.set_defaults(func=cmd_reindex)
+
+    s = sub.add_parser("export", help="the cloud's copy of a vehicle, laid out as the car's log",
+                       description="Copies every segment of VEHICLE under DIR to OUT_DIR/"
+                       "VEHICLE/<session>/seg-NNNNNN.mcap, as the car's log is laid out: a "
+                       "sealed segment is byte-identical to the car's, one still shipping is "
+                       "copied as far as the cloud holds it. Prints a JSON summary.")
+    s.add_argument("vehicle", metavar="VEHICLE")
+    s.add_argument("out_dir", metavar="OUT_DIR")
+    s.add_argument("--data", default=DEFAULT_DATA, metavar="DIR",
+                   help=f"the receiver's --data (default {DEFAULT_DATA})")
+    s.set_defaults(func=cmd_export)
 
     s = sub.add_parser("send", help="queue a command for a vehicle",
                        description="Queues a command in the receiver's catalog; it is "
