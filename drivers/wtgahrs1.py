@@ -9,6 +9,7 @@ DOP /100) are the ones used here.
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 import struct
@@ -51,8 +52,14 @@ class Layout:
 
     @property
     def struct(self) -> struct.Struct:
-        """The payload's struct (8 bytes, little-endian)."""
-        return struct.Struct(self.fmt)
+        """The payload's struct (8 bytes, little-endian), compiled once per format."""
+        return _compiled(self.fmt)
+
+
+@functools.cache
+def _compiled(fmt: str) -> struct.Struct:
+    """struct.Struct(fmt), kept: compiling it per packet was an eighth of the decoding."""
+    return struct.Struct(fmt)
 
 
 _ACC = 16.0 / 32768
