@@ -6,7 +6,7 @@ STAMP  := $(VENV)/.installed-test
 
 CHROMIUM ?= /usr/bin/chromium
 
-.PHONY: venv demo test check soak bench lint clean system-packages
+.PHONY: venv demo test check soak bench lint clean system-packages fuzz
 
 $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -40,6 +40,17 @@ check: $(STAMP)
 
 soak: $(STAMP)
 	$(PY) -m pytest -q -m soak
+
+FUZZ_SECONDS ?= 600
+FUZZ_JOBS    ?= 1
+
+# Coverage-guided fuzzing (docs/RELIABILITY.md): every harness FUZZ_SECONDS under atheris,
+# corpora minimized into tests/fuzz/corpus/, crashes kept in tests/fuzz/crashes/.
+fuzz: $(STAMP)
+	$(PY) -m pip install --quiet --disable-pip-version-check -e '.[fuzz]'
+	PY=$(PY) sh tests/fuzz/campaign.sh $(FUZZ_SECONDS) $(FUZZ_JOBS)
+	$(PY) tests/fuzz/summarize.py
+	$(PY) -m pytest -q tests/fuzz
 
 bench: $(STAMP)
 	$(VENV)/bin/sungate bench

@@ -277,6 +277,8 @@ def is_sealed(path: Path) -> bool:
             if crc == 0:
                 return True
             start = summary_start or (size - tail)
+            if not 0 < start <= size - tail:  # a summary that is not where it says
+                return False
             f.seek(start)
             summary = f.read(size - tail - start)
             got = zlib.crc32(summary)
