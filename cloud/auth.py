@@ -10,11 +10,11 @@ from __future__ import annotations
 
 import hmac
 import time
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
+from cloud.tomlfile import read_toml
 from gateway.core.errors import ConfigError
 
 Role = Literal["viewer", "operator"]
@@ -56,14 +56,7 @@ class ApiTokens:
 
 def load_api_tokens(path: Path) -> ApiTokens:
     """Read ``--api-tokens``; ConfigError names the file and the key that is wrong."""
-    try:
-        data = tomllib.loads(Path(path).read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise ConfigError(f"{path}: cannot read: {exc.strerror or exc}") from None
-    except UnicodeDecodeError as exc:
-        raise ConfigError(f"{path}: not UTF-8 text (byte {exc.start})") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: {exc}") from None
+    data = read_toml(path)
     unknown = sorted(set(data) - set(_SECTIONS))
     if unknown:
         raise ConfigError(f"{path}: unknown table {unknown[0]!r}; use [viewers] and "

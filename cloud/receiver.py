@@ -24,7 +24,6 @@ import logging
 import ssl
 import threading
 import time
-import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -44,6 +43,7 @@ from cloud.indexer import Indexer
 from cloud.live import DEFAULT_QUEUE, LiveHub
 from cloud.metrics import Snapshot, VehicleFigures, exposition, registry
 from cloud.storage import LimitError, OffsetError, VehicleStore
+from cloud.tomlfile import read_toml
 from gateway.core.errors import ConfigError, ProtocolError
 from gateway.uplink import protocol as p
 from gateway.uplink.session import (
@@ -68,14 +68,7 @@ HTTP_IDLE_S = 5.0  # an idle or unfinished HTTP connection is closed after this 
 
 def load_tokens(path: Path) -> dict[str, str]:
     """The ``[vehicles]`` table of a tokens TOML file: vehicle id → token."""
-    try:
-        data = tomllib.loads(Path(path).read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise ConfigError(f"{path}: cannot read: {exc.strerror or exc}") from None
-    except UnicodeDecodeError as exc:
-        raise ConfigError(f"{path}: not UTF-8 text (byte {exc.start})") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: {exc}") from None
+    data = read_toml(path)
     table = data.get("vehicles")
     if not isinstance(table, dict):
         raise ConfigError(f"{path}: needs a [vehicles] table mapping vehicle id to token")
