@@ -29,6 +29,7 @@ from mcap.records import (
     ChunkIndex,
     DataEnd,
     Footer,
+    Header,
     Message,
     MessageIndex,
     Metadata,
@@ -37,7 +38,7 @@ from mcap.records import (
     Statistics,
     SummaryOffset,
 )
-from mcap.writer import MCAP0_MAGIC
+from mcap.writer import LIBRARY_IDENTIFIER, MCAP0_MAGIC
 
 from gateway.core.errors import LogError
 
@@ -359,6 +360,8 @@ def repair(path: str | os.PathLike[str], *, protect_bytes: int = 0,
         if dry_run:
             return report
         tail = RecordBuilder()
+        if cut == len(_MAGIC):  # torn inside its Header: readers need one, so it gets one
+            Header(profile="", library=f"sungate repair; {LIBRARY_IDENTIFIER}").write(tail)
         DataEnd(data_section_crc=0).write(tail)  # the cut is where Data End belongs
         data_end_bytes = tail.end()
         summary_start = cut + len(data_end_bytes)

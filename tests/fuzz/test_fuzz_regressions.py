@@ -20,9 +20,6 @@ HERE = Path(__file__).resolve().parent
 
 #: crash file (NAME/file) -> (exception it raises while the bug is open, the bug)
 OPEN_BUGS: dict[str, tuple[type[BaseException], str]] = {
-    "mcap/crash-9ff1b418d2310e3eedf8d4cc822f6190da487a69": (
-        AssertionError, "gateway/mcaplog/repair.py repair: a segment torn inside its Header "
-        "record is 'sealed' with magic + footer only; the reader still reports a tear"),
     "mcap/crash-9d5824f467e700a20bb24027b51f02920cb94325": (
         AssertionError, "repair keeps a chunk (CRC fine) that iter_messages then calls a "
         "torn CHUNK record at byte 371: repair and reader disagree on the same bytes"),
