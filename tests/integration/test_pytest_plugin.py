@@ -69,5 +69,7 @@ def test_the_fixture_replays_a_capture_onto_a_port(sungate_emulators, shared_dat
             assert line, "the replay went silent"
             lines.append(line.strip())
     recorded = [ln.strip() for ln in capture.read_bytes().splitlines()]
-    start = recorded.index(lines[1])  # the first line may be cut by the open
-    assert lines[1:] == recorded[start:start + len(lines) - 1]
+    # the first line may be cut by the open; the rest is a contiguous run of the capture
+    # (found by its whole run: some sentences, a GSA in a fix that holds, repeat verbatim)
+    run = lines[1:]
+    assert any(recorded[i:i + len(run)] == run for i in range(len(recorded))), run
