@@ -18,12 +18,16 @@ import psycopg
 
 from cloud.alerts import AlertEvent
 from cloud.decoded_store import (
+    ALL_TIME,
     DEFAULT_MAX_POINTS,
     Decoded,
     NotFound,
     Progress,
     Series,
     StoredAlert,
+    bucket_width,
+    bucketed,
+    not_found,
     numeric_fields,
     skipped_topic,
 )
@@ -211,10 +215,10 @@ class PostgresStore:
         rows = self._rows("SELECT id FROM series WHERE vehicle = %s AND topic = %s AND "
                           "field = %s", (vehicle, topic, field))
         if not rows:
-            self._not_found(vehicle, topic, field)
+            raise self._not_found(vehicle, topic, field)
         sid = rows[0][0]
-        lo = -(2**63) if from_ns is None else from_ns
-        hi = 2**63 - 1 if to_ns is None else to_ns
+        lo = ALL_TIME[0] if from_ns is None else from_ns
+        hi = ALL_TIME[1] if to_ns is None else to_ns
         with self._lock, self._db.transaction():  # one snapshot for the count and the rows
             db = self._db
             row = db.execute("SELECT COUNT(*), MIN(t_ns), MAX(t_ns) FROM points WHERE "
@@ -227,23 +231,18 @@ class PostgresStore:
                 return Series(topic, field, [r[0] for r in pts], [r[1] for r in pts], False)
             start = first if from_ns is None else from_ns
             end = last if to_ns is None else to_ns
-            width = max(1, -(-(end - start + 1) // max_points))
+            width = bucket_width(start, end, max_points)
             buckets = db.execute(
                 "SELECT (t_ns - %s::bigint) / %s::bigint AS b, AVG(value), MIN(value), "
                 "MAX(value), COUNT(*) FROM points WHERE series = %s AND t_ns BETWEEN %s AND "
                 "%s GROUP BY b ORDER BY b", (start, width, sid, lo, hi)).fetchall()
-        return Series(topic, field, [start + int(r[0]) * width for r in buckets],
-                      [float(r[1]) for r in buckets], True, width,
-                      [r[2] for r in buckets], [r[3] for r in buckets],
-                      [int(r[4]) for r in buckets])
+        return bucketed(topic, field, start, width, buckets)
 
-    def _not_found(self, vehicle: str, topic: str, field: str) -> None:
-        if not self._rows("SELECT 1 FROM series WHERE vehicle = %s LIMIT 1", (vehicle,)):
-            raise NotFound(f"vehicle {vehicle!r} has no decoded series")
-        if not self._rows("SELECT 1 FROM series WHERE vehicle = %s AND topic = %s LIMIT 1",
-                          (vehicle, topic)):
-            raise NotFound(f"topic {topic!r}: no series of vehicle {vehicle!r}")
-        raise NotFound(f"field {field!r}: topic {topic!r} has no such numeric field")
+    def _not_found(self, vehicle: str, topic: str, field: str) -> NotFound:
+        return not_found(vehicle, topic, field, bool(self._rows(
+            "SELECT 1 FROM series WHERE vehicle = %s LIMIT 1", (vehicle,))), bool(self._rows(
+                "SELECT 1 FROM series WHERE vehicle = %s AND topic = %s LIMIT 1",
+                (vehicle, topic))))
 
     def alerts(self, vehicle: str | None = None, limit: int = 200) -> list[StoredAlert]:
         """The newest events, oldest first."""

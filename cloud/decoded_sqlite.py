@@ -21,12 +21,16 @@ import orjson
 
 from cloud.alerts import AlertEvent
 from cloud.decoded_store import (
+    ALL_TIME,
     DEFAULT_MAX_POINTS,
     Decoded,
     NotFound,
     Progress,
     Series,
     StoredAlert,
+    bucket_width,
+    bucketed,
+    not_found,
     numeric_fields,
     skipped_topic,
 )
@@ -216,10 +220,10 @@ class SqliteStore:
         rows = self._rows("SELECT id FROM series WHERE vehicle = ? AND topic = ? AND "
                           "field = ?", (vehicle, topic, field))
         if not rows:
-            self._not_found(vehicle, topic, field)
+            raise self._not_found(vehicle, topic, field)
         sid = rows[0][0]
-        lo = -(2**63) if from_ns is None else from_ns
-        hi = 2**63 - 1 if to_ns is None else to_ns
+        lo = ALL_TIME[0] if from_ns is None else from_ns
+        hi = ALL_TIME[1] if to_ns is None else to_ns
         with self._lock:
             db = self._db
             n, first, last = db.execute(
@@ -231,22 +235,18 @@ class SqliteStore:
                 return Series(topic, field, [r[0] for r in pts], [r[1] for r in pts], False)
             start = first if from_ns is None else from_ns
             end = last if to_ns is None else to_ns
-            width = max(1, -(-(end - start + 1) // max_points))  # ceil: N buckets cover it
+            width = bucket_width(start, end, max_points)
             rows = db.execute(
                 "SELECT (t_ns - ?) / ? AS b, AVG(value), MIN(value), MAX(value), COUNT(*) "
                 "FROM points WHERE series = ? AND t_ns BETWEEN ? AND ? GROUP BY b ORDER BY b",
                 (start, width, sid, lo, hi)).fetchall()
-        return Series(topic, field, [start + r[0] * width for r in rows],
-                      [r[1] for r in rows], True, width, [r[2] for r in rows],
-                      [r[3] for r in rows], [r[4] for r in rows])
+        return bucketed(topic, field, start, width, rows)
 
-    def _not_found(self, vehicle: str, topic: str, field: str) -> None:
-        if not self._rows("SELECT 1 FROM series WHERE vehicle = ? LIMIT 1", (vehicle,)):
-            raise NotFound(f"vehicle {vehicle!r} has no decoded series")
-        if not self._rows("SELECT 1 FROM series WHERE vehicle = ? AND topic = ? LIMIT 1",
-                          (vehicle, topic)):
-            raise NotFound(f"topic {topic!r}: no series of vehicle {vehicle!r}")
-        raise NotFound(f"field {field!r}: topic {topic!r} has no such numeric field")
+    def _not_found(self, vehicle: str, topic: str, field: str) -> NotFound:
+        return not_found(vehicle, topic, field, bool(self._rows(
+            "SELECT 1 FROM series WHERE vehicle = ? LIMIT 1", (vehicle,))), bool(self._rows(
+                "SELECT 1 FROM series WHERE vehicle = ? AND topic = ? LIMIT 1",
+                (vehicle, topic))))
 
     def alerts(self, vehicle: str | None = None, limit: int = 200) -> list[StoredAlert]:
         """The newest events, oldest first."""

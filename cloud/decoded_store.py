@@ -85,6 +85,32 @@ class StoredAlert:
         return {"id": self.id, **self.event.to_obj()}
 
 
+ALL_TIME = (-(2**63), 2**63 - 1)  # the bounds of a range not given
+
+
+def bucket_width(start: int, end: int, max_points: int) -> int:
+    """The width of ``max_points`` equal buckets covering [start, end] (ceil, >= 1 ns)."""
+    return max(1, -(-(end - start + 1) // max_points))
+
+
+def bucketed(topic: str, field: str, start: int, width: int,
+             rows: Sequence[Sequence[Any]]) -> Series:
+    """A bucketed Series from (bucket index, mean, min, max, count) rows."""
+    return Series(topic, field, [start + int(r[0]) * width for r in rows],
+                  [float(r[1]) for r in rows], True, width, [float(r[2]) for r in rows],
+                  [float(r[3]) for r in rows], [int(r[4]) for r in rows])
+
+
+def not_found(vehicle: str, topic: str, field: str, vehicle_known: bool,
+              topic_known: bool) -> NotFound:
+    """What a series query names as unknown: the vehicle, else the topic, else the field."""
+    if not vehicle_known:
+        return NotFound(f"vehicle {vehicle!r} has no decoded series")
+    if not topic_known:
+        return NotFound(f"topic {topic!r}: no series of vehicle {vehicle!r}")
+    return NotFound(f"field {field!r}: topic {topic!r} has no such numeric field")
+
+
 def skipped_topic(topic: str) -> bool:
     """Raw device bytes and raw CAN frames have no series (their decoded topics have)."""
     return topic.startswith("/raw/") or topic == "/can/raw"

@@ -172,22 +172,10 @@ def cloud_params() -> list[bytes]:
 
 
 def alerts() -> list[bytes]:
-    return [b"""[builtin]
-offline_s = 30
-device_errors = true
-device_errors_clear_s = 60
-lag_mb = 20
+    from tests.cloud.test_alerts import EXAMPLE
 
-[[rule]]
-name = "soc_low"
-topic = "/twin/state"
-field = "soc"
-op = "<"
-threshold = 0.2
-hold_s = 5
-severity = "critical"
-message = "SOC {value:.0%} under 20 %"
-""", b'[[rule]]\nname = "r"\ntopic = "/t"\nfield = "x"\nop = ">"\nthreshold = 1\n']
+    return [EXAMPLE.encode(),
+            b'[[rule]]\nname = "r"\ntopic = "/t"\nfield = "x"\nop = ">"\nthreshold = 1\n']
 
 
 def api_tokens() -> list[bytes]:
