@@ -127,10 +127,14 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
                    help="override a device's serial port, e.g. wtgahrs1=/dev/ttyUSB0")
     add_gateway_options(p)
     add_mock_options(p)
-    p.add_argument("--cloud", metavar="HOST:PORT[,HOST:PORT...]", help="ship the log to "
-                   "this cloud receiver, or to the first of these that answers, the others "
-                   "tried in turn (overrides [uplink] host/port/alternates); plaintext only "
-                   "to loopback")
+    p.add_argument("--cloud", action="append", metavar="[NAME=]HOST:PORT[,HOST:PORT...]",
+                   help="ship the log to this cloud receiver, or to the first of these that "
+                   "answers, the others tried in turn: one destination (overrides [uplink] "
+                   "host/port/alternates). Given twice (or more): that many independent "
+                   "destinations, e.g. --cloud chase=10.0.0.2:7700 --cloud cloud=HOST:7700, "
+                   "each with its own acked offsets and backlog, one down never stalling "
+                   "the other (replaces [[uplink.destinations]]; a NAME the car file has "
+                   "keeps its settings, e.g. required). Plaintext only to loopback")
     p.add_argument("--token", metavar="T", help="the vehicle's uplink token")
     p.add_argument("--cafile", metavar="CA", help="pin the cloud's CA (PEM); implies TLS")
     p.add_argument("--drain-timeout", type=float, metavar="S", help="after stopping, keep "

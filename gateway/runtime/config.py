@@ -24,9 +24,12 @@ from drivers.wtgahrs1 import Wtgahrs1Config
 from gateway.core.address import parse_host_port
 from gateway.core.errors import ConfigError
 from gateway.core.tables import ParamMap, TableMap, choices
+from gateway.mcaplog.retention import DEFAULT_DESTINATION
 from gateway.mcaplog.sink import Compression, FsyncPolicy
 
 ID_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
+# a destination's name ends its confirmation files' names (seg-NNNNNN.mcap.confirmed.NAME)
+DESTINATION_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]{0,31}")
 
 
 @dataclass(frozen=True, slots=True)
@@ -74,10 +77,44 @@ class HealthConfig:
 
 
 @dataclass(frozen=True, slots=True)
+class DestinationConfig:
+    """One destination the log is shipped to (``[[uplink.destinations]]``), independently
+    of the others: its own receivers, acked offsets, backlog and confirmations. A key it
+    does not set is taken from ``[uplink]``."""
+
+    # names it in the status and in its confirmation files ([A-Za-z0-9][A-Za-z0-9_-]{0,31});
+    # "cloud" is the destination a plain [uplink] host ships to (its seg-*.mcap.confirmed)
+    name: str = ""
+    host: str = ""  # the receiver of this destination (required)
+    port: int = 7700  # the receiver's port
+    alternates: str = ""  # more receivers of this destination, "HOST:PORT,HOST:PORT", in turn
+    # retention deletes a segment only once every required destination confirmed it
+    required: bool = True
+    token: str | None = None  # the vehicle's token there (default: uplink.token)
+    cafile: str | None = None  # pin its CA (default: uplink.cafile)
+    tls: bool | None = None  # TLS with the system CAs (default: uplink.tls)
+    server_hostname: str | None = None  # name checked in its certificate
+    client_cert: str | None = None  # optional mTLS certificate (default: uplink.client_cert)
+    client_key: str | None = None  # its key (default: uplink.client_key)
+    heartbeat_s: float | None = None  # heartbeat interval (default: uplink.heartbeat_s)
+    window_bytes: int | None = None  # bytes in flight before an ACK (default: uplink's)
+    rate_bytes_s: float | None = None  # bandwidth cap, 0: none (default: uplink's)
+    compression: Literal["zstd", "none"] | None = None  # offered in HELLO (default: uplink's)
+    compression_level: int | None = None  # zstd level, 1..19 (default: uplink's)
+    recode: bool | None = None  # APPEND_CODED (default: uplink.recode)
+
+
+# the keys a destination takes from [uplink] when it does not set them
+INHERITED_KEYS = ("token", "cafile", "tls", "server_hostname", "client_cert", "client_key",
+                  "heartbeat_s", "window_bytes", "rate_bytes_s", "compression",
+                  "compression_level", "recode")
+
+
+@dataclass(frozen=True, slots=True)
 class UplinkConfig:
     """The cloud receiver the log is shipped to (docs/protocols/uplink.md); off when
-    ``host`` is empty. ``cafile`` pins the cloud's CA and implies TLS; plaintext is
-    allowed only to a loopback address."""
+    ``host`` is empty and no ``[[uplink.destinations]]`` is given. ``cafile`` pins the
+    cloud's CA and implies TLS; plaintext is allowed only to a loopback address."""
 
     # the cloud receiver (docs/protocols/uplink.md); empty: no uplink (--cloud overrides)
     host: str = ""
@@ -100,6 +137,20 @@ class UplinkConfig:
     compression: Literal["zstd", "none"] = "zstd"  # offered in HELLO ("none": off)
     compression_level: int = 16  # zstd level of the live stream, 1..19
     recode: bool = True  # send the log's zstd chunks as their content (APPEND_CODED)
+    # several independent destinations instead of host/port, as [[uplink.destinations]]
+    # tables (name, host, port, alternates, required, and any key above to differ from
+    # here); each has its own acked offsets; --cloud given twice makes two
+    destinations: tuple[DestinationConfig, ...] = ()
+
+
+@dataclass(frozen=True, slots=True)
+class Destination:
+    """A destination as the gateway ships to it: its name, whether retention waits for
+    it, and ``uplink``: ``[uplink]`` with this destination's own keys applied."""
+
+    name: str
+    required: bool
+    uplink: UplinkConfig
 
 
 @dataclass(frozen=True, slots=True)
@@ -177,8 +228,24 @@ def _build(cls: type, data: Any, where: str, source: str) -> Any:
         if dataclasses.is_dataclass(typ):
             kwargs[name] = _build(typ, value, key, source)
             continue
+        item = _table_array_item(typ)
+        if item is not None:  # [[key]] tables
+            if not isinstance(value, list):
+                raise ConfigError(f"{source}: {key} must be an array of tables ([[{key}]]), "
+                                  f"got {type(value).__name__}")
+            kwargs[name] = tuple(_build(item, v, f"{key}[{i}]", source)
+                                 for i, v in enumerate(value))
+            continue
         kwargs[name] = _coerce(typ, value, key, source)
     return cls(**kwargs)
+
+
+def _table_array_item(typ: Any) -> type | None:
+    """The dataclass of a ``tuple[SomeConfig, ...]`` field (an array of tables), else None."""
+    args = typing.get_args(typ)
+    if typing.get_origin(typ) is tuple and args and dataclasses.is_dataclass(args[0]):
+        return typing.cast(type, args[0])
+    return None
 
 
 def _coerce(typ: Any, value: Any, key: str, source: str) -> Any:
@@ -226,33 +293,84 @@ def _validate(cfg: CarConfig) -> CarConfig:
     return cfg
 
 
-def alternates(u: UplinkConfig, src: str = "uplink") -> tuple[tuple[str, int], ...]:
+def alternates(u: UplinkConfig, src: str = "uplink", where: str = "uplink"
+               ) -> tuple[tuple[str, int], ...]:
     """``uplink.alternates`` as (host, port) pairs; ConfigError names a bad one."""
     out = []
     for item in filter(None, (x.strip() for x in u.alternates.split(","))):
         try:
             out.append(parse_host_port(item))
         except ValueError:
-            raise ConfigError(f"{src}: uplink.alternates: {item!r} is not HOST:PORT") from None
+            raise ConfigError(f"{src}: {where}.alternates: {item!r} is not HOST:PORT") from None
     return tuple(out)
 
 
-def _validate_uplink(u: UplinkConfig, src: str) -> None:
-    """``[uplink]``: port, alternates, timers and window in range."""
-    alternates(u, src)
+def destinations(u: UplinkConfig) -> tuple[Destination, ...]:
+    """Where the log goes, in order: each ``[[uplink.destinations]]`` table over the
+    ``[uplink]`` defaults, or the one destination ``cloud`` of ``[uplink] host``; ()
+    without an uplink."""
+    if not u.destinations:
+        return (Destination(DEFAULT_DESTINATION, True, u),) if u.host else ()
+    out = []
+    for d in u.destinations:
+        own = {k: getattr(d, k) for k in INHERITED_KEYS if getattr(d, k) is not None}
+        out.append(Destination(d.name, d.required, dataclasses.replace(
+            u, host=d.host, port=d.port, alternates=d.alternates, destinations=(), **own)))
+    return tuple(out)
+
+
+def required_destinations(u: UplinkConfig) -> tuple[str, ...]:
+    """The destinations retention waits for (``cloud`` when there is no uplink, so the
+    confirmations of an earlier run with one still count)."""
+    return tuple(d.name for d in destinations(u) if d.required) or (DEFAULT_DESTINATION,)
+
+
+def _validate_uplink(u: UplinkConfig, src: str, where: str = "uplink") -> None:
+    """``[uplink]`` (or one destination, at ``where``): port, alternates, timers and window
+    in range; then each destination."""
+    alternates(u, src, where)
     if not 0 < u.port < 65536:
-        raise ConfigError(f"{src}: uplink.port = {u.port}; must be 1..65535")
+        raise ConfigError(f"{src}: {where}.port = {u.port}; must be 1..65535")
     if not 1 <= u.heartbeat_s <= 3600:
-        raise ConfigError(f"{src}: uplink.heartbeat_s = {u.heartbeat_s}; must be 1..3600")
+        raise ConfigError(f"{src}: {where}.heartbeat_s = {u.heartbeat_s}; must be 1..3600")
     if u.window_bytes < 1024:
-        raise ConfigError(f"{src}: uplink.window_bytes = {u.window_bytes}; must be >= 1024")
+        raise ConfigError(f"{src}: {where}.window_bytes = {u.window_bytes}; must be >= 1024")
     if u.rate_bytes_s < 0:
-        raise ConfigError(f"{src}: uplink.rate_bytes_s = {u.rate_bytes_s}; must be >= 0")
+        raise ConfigError(f"{src}: {where}.rate_bytes_s = {u.rate_bytes_s}; must be >= 0")
     if u.drain_timeout_s < 0:
-        raise ConfigError(f"{src}: uplink.drain_timeout_s = {u.drain_timeout_s}; must be >= 0")
+        raise ConfigError(f"{src}: {where}.drain_timeout_s = {u.drain_timeout_s}; "
+                          "must be >= 0")
     if not 1 <= u.compression_level <= 19:
-        raise ConfigError(f"{src}: uplink.compression_level = {u.compression_level}; "
+        raise ConfigError(f"{src}: {where}.compression_level = {u.compression_level}; "
                           "must be 1..19")
+    if u.destinations:
+        _validate_destinations(u, src)
+
+
+def _validate_destinations(u: UplinkConfig, src: str) -> None:
+    """``[[uplink.destinations]]``: named once each, a receiver each, one required."""
+    if u.host or u.alternates:
+        raise ConfigError(f"{src}: uplink.host and uplink.destinations are exclusive: with "
+                          "[[uplink.destinations]], give each receiver in its table "
+                          "([uplink] keeps the defaults)")
+    seen: set[str] = set()
+    for i, (d, dest) in enumerate(zip(u.destinations, destinations(u), strict=True)):
+        where = f"uplink.destinations[{i}]"
+        if not DESTINATION_PATTERN.fullmatch(d.name) or d.name == "tmp":
+            raise ConfigError(f"{src}: {where}.name = {d.name!r}; must match "
+                              f"{DESTINATION_PATTERN.pattern} (and not be 'tmp')")
+        if d.name in seen:
+            raise ConfigError(f"{src}: {where}.name = {d.name!r}: another destination has "
+                              "this name; each needs its own")
+        seen.add(d.name)
+        if not d.host:
+            raise ConfigError(f"{src}: {where}.host is missing: the destination's receiver "
+                              "(HOST, with port = PORT)")
+        _validate_uplink(dest.uplink, src, where)
+    if not any(d.required for d in u.destinations):
+        raise ConfigError(f"{src}: uplink.destinations: none has required = true; retention "
+                          "deletes a segment only once the required destinations hold it, "
+                          "so at least one must be")
 
 
 def parse(text: str, source: str = "<string>") -> CarConfig:

@@ -23,8 +23,14 @@ from gateway.mcaplog.layout import new_session_id
 from gateway.mcaplog.repair import RepairReport, recover_torn
 from gateway.mcaplog.retention import Retention
 from gateway.mcaplog.sink import McapSink
-from gateway.runtime.commands import CommandHandler
-from gateway.runtime.config import CarConfig, alternates
+from gateway.runtime.commands import CommandHandler, CommandJournal
+from gateway.runtime.config import (
+    CarConfig,
+    Destination,
+    alternates,
+    destinations,
+    required_destinations,
+)
 from gateway.runtime.log_channel import RecordLogHandler
 from gateway.runtime.systemd import Notifier
 from gateway.runtime.twin_sink import TWIN_CAR_METADATA
@@ -86,7 +92,8 @@ class Gateway:
     _stop: threading.Event = field(default_factory=threading.Event)
     _health_thread: threading.Thread | None = None
     _log_handler: logging.Handler | None = None
-    uplink: Any = None  # gateway.uplink.client.UplinkClient when [uplink] host is set
+    # gateway.uplink.destinations.Uplinks when [uplink] host or destinations are set
+    uplink: Any = None
     twin: Any = None  # gateway.runtime.twin_sink.TwinSink when [twin] is enabled
     live: Any = None  # gateway.runtime.live_view.FoxgloveSink when [live] foxglove is set
     uplink_shipped: bool | None = None  # after stop: everything confirmed by the cloud?
@@ -101,7 +108,8 @@ class Gateway:
         if lc.recover_on_start:
             self.recovered = recover_torn(vehicle_dir)
         retention = Retention(vehicle_dir, int(lc.budget_mb * 2**20),
-                              int(lc.floor_free_mb * 2**20))
+                              int(lc.floor_free_mb * 2**20),
+                              required=required_destinations(self.config.uplink))
         attachments = []
         if self.config.text:
             attachments.append(("car.toml", "application/toml", self.config.text.encode()))
@@ -134,8 +142,8 @@ class Gateway:
             self.live = FoxgloveSink(host, port, server_name=f"sungate {self.vehicle_id}")
         if self.live is not None:
             self.bus.add_sink(self.live, queue_size=self.live.queue_size)
-        if self.config.uplink.host and self.uplink is None:
-            self.uplink = self._build_uplink()
+        if destinations(self.config.uplink) and self.uplink is None:
+            self.uplink = self._build_uplinks()
         if not self.drivers:
             self.drivers = build_drivers(self.config, self.bus.publish, self.clock)
         for d in self.drivers:  # drivers with events (DAQ segment breaks) report them at once
@@ -270,25 +278,50 @@ class Gateway:
             raise ValueError("this gateway runs no twin ([twin] enabled = false)")
         return self.twin.swap_model(self._load_twin_model())
 
-    def _build_uplink(self) -> Any:
-        """The uplink client of ``[uplink]``, fed by the logger's durable lengths."""
-        from gateway.uplink.client import UplinkClient, UplinkSettings
+    def _build_uplinks(self) -> Any:
+        """One uplink client per destination of ``[uplink]``, fed by the logger's durable
+        lengths; their commands share one journal (an id is applied once, whoever sent
+        it) and are applied one at a time."""
+        from gateway.uplink.destinations import Uplinks
 
-        u = self.config.uplink
+        dests = destinations(self.config.uplink)
+        journal = CommandJournal(self.data_dir / str(self.vehicle_id))
+        lock = threading.Lock()
+        return Uplinks([self._build_uplink(d, journal, lock) for d in dests],
+                       frozenset(d.name for d in dests if d.required))
+
+    def _build_uplink(self, dest: Destination, journal: CommandJournal,
+                      lock: threading.Lock) -> Any:
+        """The uplink client of one destination."""
+        from gateway.uplink.client import UplinkClient, UplinkSettings
+        from gateway.uplink.protocol import Command, CommandResult
+
+        u = dest.uplink
         settings = UplinkSettings(u.host, u.port, u.token or None, u.cafile or None, u.tls,
                                   u.server_hostname or None, u.client_cert or None,
                                   u.client_key or None, u.heartbeat_s, u.window_bytes,
                                   u.rate_bytes_s, compression=u.compression,
                                   compression_level=u.compression_level, recode=u.recode,
-                                  alternates=alternates(u))
+                                  alternates=alternates(u), name=dest.name)
         logger = self.logger
         client = UplinkClient(settings, self.data_dir, str(self.vehicle_id),
                               live_states=logger.segment_states if logger else list,
                               live_session=self.session_id, boot_id=str(self.session_id))
-        client.on_command = CommandHandler(
-            self.data_dir / str(self.vehicle_id), uplink=client, publish=self.bus.publish,
+
+        def publish(rec: Record) -> None:  # /uplink/commands: which destination sent it
+            self.bus.publish(Record(rec.topic, rec.t_ns, {**rec.data, "destination": dest.name},
+                                    rec.recv_ns))
+
+        handler = CommandHandler(
+            self.data_dir / str(self.vehicle_id), uplink=client, publish=publish,
             on_twin_model=self.swap_twin_model, on_reload_twin=self.reload_twin_model,
-            now_ns=client.now_ns)
+            now_ns=client.now_ns, journal=journal)
+
+        def on_command(cmd: Command) -> CommandResult:
+            with lock:
+                return handler(cmd)
+
+        client.on_command = on_command
         return client
 
     def _on_durable(self, state: Any) -> None:

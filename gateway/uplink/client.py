@@ -11,6 +11,10 @@ against a dead link, reconnects with capped exponential backoff. With a protocol
 the APPENDs go through one zstd stream per connection, MCAP chunks as their content
 (APPEND_CODED, :mod:`gateway.uplink.coding`). Commands from the cloud go to
 ``on_command`` (the runtime's :class:`gateway.runtime.commands.CommandHandler`).
+
+One client ships to one destination (``UplinkSettings.name``; its receivers tried in
+turn) and writes that destination's confirmation markers; several destinations are
+several clients (:mod:`gateway.uplink.destinations`), each with its own state.
 """
 
 from __future__ import annotations
@@ -32,7 +36,7 @@ from gateway.core.backoff import Backoff
 from gateway.core.errors import ConfigError, ProtocolError
 from gateway.mcaplog.layout import file_sha256, software_version
 from gateway.mcaplog.repair import is_sealed
-from gateway.mcaplog.retention import list_segments, mark_confirmed
+from gateway.mcaplog.retention import DEFAULT_DESTINATION, list_segments, mark_confirmed
 from gateway.mcaplog.sink import SegmentState
 from gateway.uplink import protocol as p
 from gateway.uplink.coding import McapCoder
@@ -54,7 +58,7 @@ log = logging.getLogger(__name__)
 
 @dataclass
 class UplinkSettings:
-    """Where the cloud is, how to authenticate, and the link's timers."""
+    """Where the cloud is (one destination), how to authenticate, and the link's timers."""
 
     host: str
     port: int
@@ -78,6 +82,7 @@ class UplinkSettings:
     recode: bool = True  # send zstd MCAP chunks as their content (APPEND_CODED)
     # more receivers of the same destination, tried in turn when one cannot be reached
     alternates: tuple[tuple[str, int], ...] = ()
+    name: str = DEFAULT_DESTINATION  # the destination: in the status and its confirmations
 
     @property
     def endpoints(self) -> list[tuple[str, int]]:
@@ -101,8 +106,8 @@ class UplinkSettings:
             return ctx
         for host, _ in self.endpoints:
             if not is_loopback(host):
-                raise ConfigError(f"uplink to {host}: plaintext is allowed only to loopback; "
-                                  "give a cafile (or tls = true)")
+                raise ConfigError(f"uplink {self.name} to {host}: plaintext is allowed only "
+                                  "to loopback; give a cafile (or tls = true)")
         return None
 
 
@@ -159,7 +164,8 @@ class UplinkClient:
 
     def start(self) -> None:
         """Start the uplink thread (connects in the background)."""
-        self._thread = threading.Thread(target=self._run, name="uplink", daemon=True)
+        self._thread = threading.Thread(target=self._run, name=f"uplink-{self.settings.name}",
+                                        daemon=True)
         self._thread.start()
 
     def notify(self, _state: SegmentState | None = None) -> None:
@@ -169,10 +175,14 @@ class UplinkClient:
             with contextlib.suppress(RuntimeError):
                 loop.call_soon_threadsafe(wake.set)
 
-    def drain(self, timeout_s: float) -> bool:
-        """Wait until every known segment is confirmed by the cloud; False on timeout."""
+    def begin_drain(self) -> None:
+        """Forget the last "shipped everything": it is decided again from now on."""
         self._drained.clear()
         self.notify()
+
+    def drain(self, timeout_s: float) -> bool:
+        """Wait until every known segment is confirmed by the cloud; False on timeout."""
+        self.begin_drain()
         end = time.monotonic() + timeout_s
         while True:
             if self._drained.wait(min(0.2, max(0.0, end - time.monotonic()))):
@@ -183,13 +193,17 @@ class UplinkClient:
 
     def stop(self, timeout_s: float = 5.0) -> None:
         """Close the connection and end the thread."""
+        self.request_stop()
+        if self._thread is not None:
+            self._thread.join(timeout_s)
+
+    def request_stop(self) -> None:
+        """Tell the thread to close the connection and end (:meth:`stop` also waits)."""
         self._stopping = True
         loop, task = self._loop, self._task
         if loop is not None and task is not None:
             with contextlib.suppress(RuntimeError):
                 loop.call_soon_threadsafe(task.cancel)
-        if self._thread is not None:
-            self._thread.join(timeout_s)
 
     def status(self) -> dict[str, Any]:
         """The ``uplink`` section of ``/gateway/health``; safe from any thread."""
@@ -200,6 +214,16 @@ class UplinkClient:
     def shipped_everything(self) -> bool:
         """True when every segment known to the uplink is confirmed."""
         return self._drained.is_set()
+
+    @property
+    def name(self) -> str:
+        """The destination this client ships to."""
+        return self.settings.name
+
+    @property
+    def connected(self) -> bool:
+        """A receiver of the destination is connected now."""
+        return self.session.connected
 
     # -- what commands may change (gateway.runtime.commands.UplinkControls) -------------
 
@@ -248,10 +272,10 @@ class UplinkClient:
             except (OSError, EOFError, ssl.SSLError, ProtocolError, TimeoutError,
                     asyncio.IncompleteReadError) as exc:
                 self._last_error = f"{type(exc).__name__}: {exc}"
-                log.warning("uplink to %s:%d: %s", host, port, self._last_error)
+                log.warning("uplink %s to %s:%d: %s", s.name, host, port, self._last_error)
             except ConfigError as exc:
                 self._last_error = str(exc)
-                log.error("uplink: %s", exc)
+                log.error("uplink %s: %s", s.name, exc)
             self.session.disconnected()
             self._publish_status()
             if self._stopping:
@@ -309,7 +333,7 @@ class UplinkClient:
             self._publish_status()
             heartbeat = min(s.heartbeat_s, welcome.heartbeat_s)
             out_max = min(welcome.max_frame, s.max_frame)
-            log.info("uplink connected to %s:%d (%s)%s", host, port, welcome.server,
+            log.info("uplink %s connected to %s:%d (%s)%s", s.name, host, port, welcome.server,
                      f"; prompt: {welcome.prompt}" if welcome.prompt else "")
             tasks = [asyncio.create_task(self._receive(reader, writer, enc, dec, heartbeat)),
                      asyncio.create_task(self._ship(writer, enc, out_max, coded)),
@@ -360,29 +384,44 @@ class UplinkClient:
     def _rescan(self) -> None:
         """Track the live session's states and every unconfirmed segment on disk."""
         self._track_live()
-        known = self.session.segments
-        for sf in list_segments(self.vehicle_dir):
+        known, name = self.session.segments, self.settings.name
+        for sf in list_segments(self.vehicle_dir, (name,)):
             key = segment_key(sf.path)
             if sf.confirmed or key in known or sf.path.parent.name == self.live_session:
                 continue
-            if not is_sealed(sf.path):
-                if key not in self._unsealed_warned:
-                    self._unsealed_warned.add(key)
-                    log.warning("uplink: %s is not sealed (torn?); not shipped until it is "
-                                "recovered", sf.path)
+            try:
+                if not is_sealed(sf.path):
+                    if key not in self._unsealed_warned:
+                        self._unsealed_warned.add(key)
+                        log.warning("uplink %s: %s is not sealed (torn?); not shipped until "
+                                    "it is recovered", name, sf.path)
+                    continue
+                digest = file_sha256(sf.path)
+            except FileNotFoundError:  # deleted meanwhile (the other destinations had it)
                 continue
-            self.session.track(sf.path, sf.bytes, True, file_sha256(sf.path))
+            self.session.track(sf.path, sf.bytes, True, digest)
 
     def _confirm(self, c: Confirm) -> None:
+        name = self.settings.name
+        if not c.path.exists():  # retention took it meanwhile: no marker without a segment
+            self._gone(c.key)
+            return
         try:
-            mark_confirmed(c.path, c.sha256)
+            mark_confirmed(c.path, c.sha256, name)
         except OSError as exc:
-            log.error("uplink: cannot mark %s confirmed: %s", c.path, exc)
+            log.error("uplink %s: cannot mark %s confirmed: %s", name, c.path, exc)
             return
         self.session.confirmed(c.key)
         self._coder.forget(c.key)
-        log.info("uplink: %s confirmed by the cloud (%d B)", c.key,
+        log.info("uplink: %s confirmed by %s (%d B)", c.key, name,
                  self.session.segments[c.key].durable)
+
+    def _gone(self, key: str) -> None:
+        """The segment was deleted before this destination confirmed it."""
+        log.warning("uplink %s: %s was deleted before it was confirmed here (the required "
+                    "destinations hold it; this one is not required)", self.settings.name, key)
+        self.session.deleted(key)
+        self._coder.forget(key)
 
     async def _ship(self, writer: asyncio.StreamWriter, enc: p.FrameEncoder,
                     max_frame: int, coded: bool) -> None:
@@ -403,19 +442,23 @@ class UplinkClient:
                 self._rescan()
             while (plan := session.next_append(capacity)) is not None:
                 n = await self._throttle(plan.n)
-                data = _pread(plan.path, plan.offset, n)
-                if len(data) < n:
-                    session.short_read(plan.key, len(data))
-                    continue
                 msg: p.Message
-                if coded:
-                    path = plan.path
-                    pieces, n = self._coder.pieces(
-                        plan.key, plan.offset, data, lambda o, k, f=path: _pread(f, o, k),
-                        budget)
-                    msg = p.AppendCoded(plan.key, plan.offset, pieces)
-                else:
-                    msg = p.Append(plan.key, plan.offset, data)
+                try:
+                    data = _pread(plan.path, plan.offset, n)
+                    if len(data) < n:
+                        session.short_read(plan.key, len(data))
+                        continue
+                    if coded:
+                        path = plan.path
+                        pieces, n = self._coder.pieces(
+                            plan.key, plan.offset, data, lambda o, k, f=path: _pread(f, o, k),
+                            budget)
+                        msg = p.AppendCoded(plan.key, plan.offset, pieces)
+                    else:
+                        msg = p.Append(plan.key, plan.offset, data)
+                except FileNotFoundError:  # retention took it: the required ones have it
+                    self._gone(plan.key)
+                    continue
                 # far behind (catching up): the fast stream, so the compressor is not the
                 # bottleneck; else the live stream's better ratio
                 frame = enc.encode(msg, max_frame=max_frame, compress=True, bulk=plan.bulk)
@@ -484,7 +527,8 @@ class UplinkClient:
     # -- status ------------------------------------------------------------------------
 
     def _publish_status(self) -> None:
-        st = {"configured": True, "server": "{}:{}".format(*self._endpoint),
+        st = {"configured": True, "destination": self.settings.name,
+              "server": "{}:{}".format(*self._endpoint),
               **self.session.status(),
               "reconnects": max(0, self._connections - 1),
               "connections": self._connections,

@@ -143,6 +143,7 @@ class CarSession:
     acked_bytes: int = 0
     rtt_ms: float | None = None
     prompt: str = ""
+    gone: set[str] = field(default_factory=set)  # deleted before this destination had them
 
     def __post_init__(self) -> None:
         p.check_id(self.vehicle_id, "vehicle id")
@@ -153,6 +154,8 @@ class CarSession:
               live: bool = False) -> None:
         """A segment's local state: new, grown, or sealed (a sealed one stays sealed)."""
         key = segment_key(path)
+        if key in self.gone:
+            return
         g = self.segments.get(key)
         if g is None:
             self.segments[key] = SegmentView(key, path, durable, sealed, sha256, live)
@@ -295,6 +298,12 @@ class CarSession:
         """The loop marked ``key`` confirmed on disk: it is done."""
         self.segments[key].confirmed = True
 
+    def deleted(self, key: str) -> None:
+        """The segment file is gone (retention, once the required destinations had it):
+        not shipped, not tracked again."""
+        self.gone.add(key)
+        self.segments.pop(key, None)
+
     def status(self) -> dict[str, Any]:
         """The session's part of the uplink status."""
         segs = list(self.segments.values())
@@ -305,6 +314,7 @@ class CarSession:
                 "segments_confirmed": len(segs) - len(pending),
                 "segments_pending": len(pending),
                 "conflicts": [g.conflict for g in segs if g.conflict],
+                "segments_deleted_unshipped": len(self.gone),
                 "rtt_ms": self.rtt_ms, "prompt": self.prompt}
 
 
