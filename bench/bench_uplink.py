@@ -301,9 +301,10 @@ def coded_frames(segment: Path, boundaries: list[tuple[float, int]], skip_s: flo
 
 
 def _cars(port: int, n: int, seconds: float, rate_bytes_s: int, ready: object,
-          frames: list[tuple[float, int, bytes]] | None = None) -> None:
-    """Child process: ``n`` simulated cars. With ``frames`` (protocol 2) each sends that
-    frame sequence on its schedule; else one APPEND of a second's random data per second."""
+          frames: list[tuple[float, int, bytes]] | None = None, prefix: str = "car") -> None:
+    """Child process: ``n`` simulated cars (``<prefix><i>``). With ``frames`` (protocol 2)
+    each sends that frame sequence on its schedule; else one APPEND of a second's random
+    data per second."""
     import asyncio
     import random
 
@@ -320,8 +321,8 @@ def _cars(port: int, n: int, seconds: float, rate_bytes_s: int, ready: object,
             raise RuntimeError(f"car{i}: no receiver on port {port}")
         key = f"{SESSION}/seg-000001.mcap"
         offer = (p.SegmentOffer(key, 0),)
-        hello = p.Hello(f"car{i}", None, segments=offer, compression=("zstd",),
-                        recode=p.RECODE_RECIPE) if frames else p.Hello(f"car{i}", None,
+        hello = p.Hello(f"{prefix}{i}", None, segments=offer, compression=("zstd",),
+                        recode=p.RECODE_RECIPE) if frames else p.Hello(f"{prefix}{i}", None,
                                                                         segments=offer)
         writer.write(p.encode(hello))
         await writer.drain()

@@ -25,9 +25,15 @@ from aiohttp import WSMsgType, web
 
 from cloud import commands as cloud_commands
 from cloud.auth import LOOPBACK_CALLER, ApiTokens, Caller, RateLimit
-from cloud.catalog import Catalog, QueuedCommand
+from cloud.catalog import CatalogStore, QueuedCommand
 from cloud.dashboard import PUBLIC_PATHS, STATIC, TOKEN_COOKIE, Dashboard, is_page, login_redirect
-from cloud.decoded_store import DEFAULT_MAX_POINTS, MAX_POINTS_LIMIT, DecodedStore, NotFound
+from cloud.decoded_store import (
+    DEFAULT_MAX_POINTS,
+    MAX_POINTS_LIMIT,
+    DecodedStore,
+    NotFound,
+    StoreUnavailable,
+)
 from cloud.laps import DEFAULT_RADIUS_M, lap_table
 from cloud.live import LiveHub
 from cloud.metrics import CONTENT_TYPE as METRICS_CONTENT_TYPE
@@ -50,7 +56,7 @@ class CloudService(Protocol):
     """What the API reads of the receiver."""
 
     data_dir: Path
-    catalog: Catalog
+    catalog: CatalogStore
     store: DecodedStore
     hub: LiveHub
 
@@ -187,6 +193,9 @@ class Api:
                        ("allow", "www-authenticate", "retry-after")}
             return json_response({"error": f"{exc.reason}: {request.method} "
                                   f"{request.path[:200]}"}, exc.status, headers)
+        except StoreUnavailable as exc:  # a fleet's PostgreSQL is down or restarting
+            return json_response({"error": f"the store is unavailable, try again: {exc}"},
+                                 503, {"Retry-After": "2"})
 
     def caller(self, request: web.Request) -> Caller | None:
         """Who is calling: the bearer token's (or the cookie's) holder."""
@@ -380,7 +389,16 @@ class Api:
         except ProtocolError:
             raise ApiError(404, f"segment {key[:140]!r}: no such segment (keys are "
                            "SESSION/seg-NNNNNN.mcap)") from None
-        path = self.service.data_dir / vehicle / key
+        fleet = getattr(self.service, "fleet", None)
+        if fleet is not None:  # the bytes are in JetStream, whoever holds the car
+            try:
+                found = await fleet.cached_file(vehicle, key)
+            except OSError as exc:
+                raise ApiError(503, f"segment {key!r}: the segment store is unavailable "
+                               f"({exc}); try again") from None
+            path = found if found is not None else self.service.data_dir / "-" / key
+        else:
+            path = self.service.data_dir / vehicle / key
         if not path.is_file():
             raise ApiError(404, f"segment {key!r}: vehicle {vehicle!r} has no such segment")
         return web.FileResponse(path, headers={"Content-Type": "application/octet-stream"})

@@ -9,7 +9,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from cloud.catalog import Catalog, QueuedCommand
+from cloud.catalog import Catalog, CatalogStore, QueuedCommand
 from gateway.core.errors import ConfigError
 from gateway.uplink.protocol import check_id
 
@@ -59,18 +59,53 @@ def twin_model_args(path: Path) -> dict[str, Any]:
             "bytes": len(data)}
 
 
-def queue(data_dir: Path, vehicle: str, kind: str, args: Any,
-          expires_in_s: float | None = None) -> QueuedCommand:
-    """Queue a command in the receiver's catalog under ``data_dir``."""
+def _checked(vehicle: str, kind: str, args: Any) -> dict[str, Any]:
+    """The command's args once the vehicle id and the command are valid (ConfigError)."""
     try:
         check_id(vehicle, "vehicle id")
     except Exception as exc:
         raise ConfigError(str(exc)) from None
-    args = validate(kind, args)
+    return validate(kind, args)
+
+
+def _queue_checked(catalog: CatalogStore, vehicle: str, kind: str, args: dict[str, Any],
+                   expires_in_s: float | None) -> QueuedCommand:
     now = time.time_ns()
     expires = 0 if not expires_in_s else now + int(expires_in_s * 1e9)
+    return catalog.queue_command(new_command_id(now), vehicle, kind, args, expires)
+
+
+def queue_in(catalog: CatalogStore, vehicle: str, kind: str, args: Any,
+             expires_in_s: float | None = None) -> QueuedCommand:
+    """Queue a command in ``catalog`` (SQLite or a fleet's PostgreSQL), validated."""
+    return _queue_checked(catalog, vehicle, kind, _checked(vehicle, kind, args),
+                          expires_in_s)
+
+
+def queue(data_dir: Path, vehicle: str, kind: str, args: Any,
+          expires_in_s: float | None = None) -> QueuedCommand:
+    """Queue a command in the receiver's catalog under ``data_dir`` (checked before the
+    catalog is opened, so a wrong command creates no file)."""
+    args = _checked(vehicle, kind, args)
     catalog = Catalog(data_dir, durable_commits=True)
     try:
-        return catalog.queue_command(new_command_id(now), vehicle, kind, args, expires)
+        return _queue_checked(catalog, vehicle, kind, args, expires_in_s)
+    finally:
+        catalog.close()
+
+
+def queue_fleet(db_url: str, vehicle: str, kind: str, args: Any,
+                expires_in_s: float | None = None) -> QueuedCommand:
+    """Queue a command in a fleet's catalog (PostgreSQL): whichever receiver holds the car
+    delivers it."""
+    from cloud.catalog_pg import PgCatalog  # psycopg only where a fleet is used
+
+    args = _checked(vehicle, kind, args)
+    try:
+        catalog = PgCatalog(db_url)
+    except ConnectionError as exc:
+        raise ConfigError(str(exc)) from None
+    try:
+        return _queue_checked(catalog, vehicle, kind, args, expires_in_s)
     finally:
         catalog.close()

@@ -108,7 +108,11 @@ class Decoder:
         progress = Progress(follower.offset, total + len(records), follower.done,
                             follower.error)
         if records or events or follower.done or follower.error or entry is None:
-            self.store.commit(job.vehicle, job.segment, progress, records, events)
+            try:
+                self.store.commit(job.vehicle, job.segment, progress, records, events)
+            except Exception:  # not stored: the next job re-reads from the stored offset
+                self._followers.pop(key, None)
+                raise
         if follower.done or follower.error:
             self._followers.pop(key, None)
             if follower.error:
@@ -170,7 +174,8 @@ def worker_lock_name(index: int) -> str:
     return f".decoder-{index}.lock"
 
 
-def init_worker(data_dir: str, alerts: AlertConfig | None, index: int = 0) -> None:
+def init_worker(data_dir: str, alerts: AlertConfig | None, index: int = 0,
+                db_url: str | None = None) -> None:
     """Pool initializer: die with the receiver, take the worker's lock, open the store."""
     global _decoder, _lock_file
     if sys.platform.startswith("linux"):
@@ -182,7 +187,19 @@ def init_worker(data_dir: str, alerts: AlertConfig | None, index: int = 0) -> No
     except BlockingIOError:
         raise RuntimeError(f"{data_dir}: decode worker {index} of an earlier receiver "
                            "still runs") from None
-    _decoder = Decoder(Path(data_dir), alerts)
+    store: DecodedStore | None = None
+    if db_url:
+        from cloud.decoded_pg import PostgresStore  # a fleet's: only its workers need psycopg
+
+        for attempt in range(30):  # the server may be restarting: the pool retries anyway
+            try:
+                store = PostgresStore(db_url)
+                break
+            except ConnectionError:
+                if attempt == 29:
+                    raise
+                time.sleep(1.0)
+    _decoder = Decoder(Path(data_dir), alerts, store)
     log.debug("decode worker %d for %s", os.getpid(), data_dir)
 
 

@@ -25,6 +25,11 @@ class NotFound(LookupError):
     """An unknown vehicle, topic or field (the API answers 404 naming it)."""
 
 
+class StoreUnavailable(ConnectionError):
+    """A shared store (PostgreSQL) cannot be reached or did not answer in time; the next
+    call tries again. The receiver's cue to stop ACKing (back-pressure, not loss)."""
+
+
 @dataclass(frozen=True, slots=True)
 class Decoded:
     """One decoded record of a vehicle."""

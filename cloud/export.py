@@ -5,10 +5,13 @@ replay``, ``report``, Foxglove) reads it as it reads the car's. A segment the ca
 and the cloud verified is byte-identical to the car's; one still shipping is exported as
 far as the cloud holds it (a torn segment, which the readers handle). Files are written
 through a temporary name and renamed, so an interrupted export leaves no half file.
+A fleet's copy (``--db``/``--nats``) is read from JetStream: the catalog in PostgreSQL
+names the segments, the stream and object store hold their bytes.
 """
 
 from __future__ import annotations
 
+import asyncio
 import os
 import shutil
 from dataclasses import dataclass, field
@@ -59,14 +62,59 @@ def export(data_dir: Path, vehicle: str, out_dir: Path) -> ExportReport:
         src = data_dir / vehicle / key
         if not src.is_file():
             continue
-        dest = out_dir / vehicle / key
-        dest.parent.mkdir(parents=True, exist_ok=True)
-        tmp = dest.with_name(dest.name + ".part")
-        with open(src, "rb") as f, open(tmp, "wb") as g:
-            shutil.copyfileobj(f, g, 1 << 20)
-            g.flush()
-            os.fsync(g.fileno())
-        os.replace(tmp, dest)
-        report.segments.append({"segment": key, "length": dest.stat().st_size,
-                                "sealed": bool(row["complete"]), "sha256": row["sha256"]})
+        with open(src, "rb") as f:
+            _write(out_dir / vehicle / key, lambda g, f=f: shutil.copyfileobj(f, g, 1 << 20))
+        _note(report, row, out_dir / vehicle / key)
+    return report
+
+
+def _write(dest: Path, fill: Any) -> None:
+    """``dest`` written through a ``.part`` file, fsynced, renamed into place."""
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    tmp = dest.with_name(dest.name + ".part")
+    with open(tmp, "wb") as g:
+        fill(g)
+        g.flush()
+        os.fsync(g.fileno())
+    os.replace(tmp, dest)
+
+
+def _note(report: ExportReport, row: dict[str, Any], dest: Path) -> None:
+    report.segments.append({"segment": row["segment"], "length": dest.stat().st_size,
+                            "sealed": bool(row["complete"]), "sha256": row["sha256"]})
+
+
+def export_fleet(db_url: str, nats_url: str, vehicle: str, out_dir: Path) -> ExportReport:
+    """Copy every segment of ``vehicle`` from a fleet (PostgreSQL + JetStream)."""
+    from cloud.catalog_pg import PgCatalog
+    from cloud.segments_js import JetStreamSegments, connect
+
+    try:
+        check_id(vehicle, "vehicle id")
+    except Exception as exc:
+        raise ConfigError(str(exc)) from None
+    catalog = PgCatalog(db_url)
+    try:
+        if not catalog.vehicle_known(vehicle):
+            raise ConfigError(f"no vehicle {vehicle!r} in the fleet's catalog")
+        rows = catalog.segments(vehicle)
+    finally:
+        catalog.close()
+    out_dir = Path(out_dir)
+    report = ExportReport(vehicle, str(out_dir))
+
+    async def copy() -> None:
+        nc = await connect(nats_url, name="sungate-export")
+        try:
+            segs = JetStreamSegments(nc).vehicle(vehicle)
+            for row in rows:
+                data = await segs.read(row["segment"])
+                if not data:
+                    continue
+                dest = out_dir / vehicle / row["segment"]
+                await asyncio.to_thread(_write, dest, lambda g, d=data: g.write(d))
+                _note(report, row, dest)
+        finally:
+            await nc.close()
+    asyncio.run(copy())
     return report

@@ -58,13 +58,14 @@ class Indexer:
     def __init__(self, data_dir: Path, alerts: AlertConfig | None,
                  on_result: Callable[[JobResult], None],
                  watching: Callable[[str], bool] = lambda vehicle: False,
-                 workers: int = 1) -> None:
+                 workers: int = 1, db_url: str | None = None) -> None:
         if workers < 1:
             raise ValueError(f"workers must be >= 1, got {workers}")
         self.data_dir = Path(data_dir)
         self.alerts = alerts
         self.on_result = on_result
         self.watching = watching
+        self.db_url = db_url  # the workers' decoded store: PostgreSQL, else SQLite in data_dir
         self._target: dict[Key, int] = {}  # durable length to decode to
         self._decoded: dict[Key, int] = {}  # offset decoding reached
         self._finished: set[Key] = set()  # done or stopped for good
@@ -147,7 +148,7 @@ class Indexer:
             shard.pool = ProcessPoolExecutor(1, mp_context=_context(),
                                              initializer=init_worker,
                                              initargs=(str(self.data_dir), self.alerts,
-                                                       shard.index))
+                                                       shard.index, self.db_url))
         return shard.pool
 
     async def _run(self, shard: _Shard) -> None:
@@ -169,6 +170,13 @@ class Indexer:
                     broken.shutdown(wait=False, cancel_futures=True)
                 self._requeue(key)
                 await asyncio.sleep(RESTART_DELAY_S)
+                continue
+            except ConnectionError as exc:  # the store is down: again, later
+                self.failures += 1
+                log.warning("vehicle %s: decoding %s waits for the store: %s", key[0],
+                            key[1], exc)
+                await asyncio.sleep(RESTART_DELAY_S)
+                self._requeue(key)
                 continue
             except Exception as exc:  # a bug or an unreadable file: not this segment again
                 self.failures += 1

@@ -21,6 +21,8 @@ import asyncio
 import contextlib
 import json
 import logging
+import os
+import socket
 import ssl
 import threading
 import time
@@ -36,15 +38,20 @@ from aiohttp import web
 from cloud.alerts import AlertConfig, AlertEvent, OfflineAlerts, default_alerts
 from cloud.api import Api, ApiSettings, lag_bytes
 from cloud.auth import ApiTokens, RateLimit
-from cloud.catalog import Catalog
+from cloud.catalog import Catalog, CatalogStore
+from cloud.catalog_pg import PgCatalog
 from cloud.decode_worker import LOCK_WAIT_S, JobResult, take_lock
+from cloud.decoded_pg import PostgresStore
 from cloud.decoded_sqlite import SqliteStore
+from cloud.decoded_store import DecodedStore
+from cloud.fleet import CACHE_NAME, FleetLink, UpkeepLeader
 from cloud.indexer import Indexer
 from cloud.live import DEFAULT_QUEUE, LiveHub
 from cloud.metrics import Snapshot, VehicleFigures, exposition, registry
+from cloud.segments_js import Fenced, SegmentsUnavailable, VehicleSegments, tls_context
 from cloud.storage import LimitError, OffsetError, VehicleStore
 from cloud.tomlfile import read_toml
-from gateway.core.errors import ConfigError, ProtocolError
+from gateway.core.errors import ConfigError, ProtocolError, ServiceUnavailable
 from gateway.uplink import protocol as p
 from gateway.uplink.session import (
     Admit,
@@ -113,6 +120,20 @@ class ReceiverConfig:
     live_queue: int = DEFAULT_QUEUE  # messages a live client may fall behind before it is dropped
     decoded_retention_s: float | None = None  # series points older than this are dropped
     lap_gate: tuple[float, float, float] | None = None  # start/finish (lat, lon, radius_m)
+    # the fleet (docs/FLEET.md): catalog, commands, series and alerts in PostgreSQL, segment
+    # bytes and live fan-out in NATS JetStream; --data then only holds a local cache
+    db_url: str | None = None
+    nats_url: str | None = None
+    receiver_id: str = ""  # this receiver's name in leases and the catalog
+    nats_replicas: int = 1  # JetStream replicas of the segment streams (3 in production)
+    nats_ca: Path | None = None  # CA of a tls:// NATS cluster (default: the system's)
+    nats_cert: Path | None = None  # client certificate and key, when the cluster asks (mTLS)
+    nats_key: Path | None = None
+
+    @property
+    def fleet(self) -> bool:
+        """Shared state in PostgreSQL and JetStream (not the embedded --data)."""
+        return self.db_url is not None or self.nats_url is not None
 
 
 @dataclass
@@ -125,8 +146,9 @@ class _Conn:
     appended_bytes: int = 0
     recompressor: Any = None  # for APPEND_CODED; used under the vehicle lock only
     # the catalog's lengths lag the files (the truth) by at most CATALOG_LAG_S
-    catalog_due: dict[str, int] = field(default_factory=dict)  # key -> length not yet noted
-    catalog_t: float = 0.0
+    pending: list[Any] = field(default_factory=list)  # its unanswered commands, as polled
+    commands_polled: asyncio.Event = field(default_factory=asyncio.Event)
+    segments: VehicleSegments | None = None  # fleet: the vehicle's segments, leased to us
 
     @property
     def vehicle(self) -> str:
@@ -146,12 +168,42 @@ class Receiver:
         self.cfg = cfg
         self.ssl_context()  # refuse plaintext off loopback before touching any state
         self._check_http()
-        self.data_dir = cfg.data_dir
-        self.catalog = Catalog(cfg.data_dir)
-        self.store = SqliteStore(cfg.data_dir)
+        self.fleet: FleetLink | None = None
+        if cfg.fleet:
+            if not (cfg.db_url and cfg.nats_url):
+                raise ConfigError("a fleet receiver needs both --db postgresql://... and "
+                                  "--nats nats://... (or neither: everything in --data)")
+            self.receiver_id = cfg.receiver_id or f"{socket.gethostname()}-{os.getpid()}"
+            self.data_dir = cfg.data_dir / CACHE_NAME
+            try:
+                self.catalog: CatalogStore = PgCatalog(cfg.db_url)
+                self.store: DecodedStore = PostgresStore(cfg.db_url)
+            except ConnectionError as exc:  # said, not a traceback; systemd restarts us
+                raise ServiceUnavailable(str(exc)) from None
+            tls = None
+            if cfg.nats_ca or cfg.nats_cert or cfg.nats_url.startswith("tls://"):
+                try:
+                    tls = tls_context(cfg.nats_ca, cfg.nats_cert, cfg.nats_key)
+                except (OSError, ssl.SSLError) as exc:
+                    raise ConfigError(f"NATS TLS files: cannot load: {exc}") from None
+            self.fleet = FleetLink(cfg.nats_url, self.receiver_id, self.data_dir,
+                                   replicas=cfg.nats_replicas, tls=tls)
+            self.leader: UpkeepLeader | None = UpkeepLeader(cfg.db_url)
+        else:
+            self.receiver_id = cfg.receiver_id
+            self.leader = None
+            self.data_dir = cfg.data_dir
+            self.catalog = Catalog(cfg.data_dir)
+            self.store = SqliteStore(cfg.data_dir)
         self.hub = LiveHub(cfg.live_queue)
-        self.indexer = Indexer(cfg.data_dir, cfg.alerts, self._decoded, self.hub.watching,
-                               cfg.decode_workers)
+        # a fleet's live records go out to every receiver, watched here or not
+        watching = (lambda vehicle: True) if self.fleet else self.hub.watching
+        self.indexer = Indexer(self.data_dir, cfg.alerts, self._decoded, watching,
+                               cfg.decode_workers, db_url=cfg.db_url)
+        self._fleet_online: set[str] = set()  # online at any receiver, by the catalog
+        self._due: dict[str, dict[str, int]] = {}  # vehicle -> key -> length to note
+        self._catalog_down = ""  # why the last catalog write failed ("" = it works)
+        self._catalog_t = 0.0  # monotonic time of the last note
         self._decode_lock: IO[Any] | None = None
         active = [(a.event.vehicle, a.event.rule) for a in self.store.active_alerts()]
         self.offline_alerts = OfflineAlerts(cfg.alerts, active) if cfg.alerts else None
@@ -213,14 +265,23 @@ class Receiver:
     async def start(self) -> None:
         """Listen (and serve HTTP when configured); resume decoding where it stopped."""
         ctx = self.ssl_context()
-        self.catalog.all_offline()
+        if self.fleet is not None:
+            self.data_dir.mkdir(parents=True, exist_ok=True)
         if self.cfg.decode:
             try:  # a killed receiver's lock is gone with it
-                self._decode_lock = take_lock(self.cfg.data_dir, LOCK_WAIT_S)
+                self._decode_lock = take_lock(self.data_dir, LOCK_WAIT_S)
             except BlockingIOError:
                 raise ConfigError(f"{self.cfg.data_dir}: another receiver decodes in this "
                                   "directory; give each its own --data") from None
-        if self.cfg.decode:  # before any car connects: the scan has the stores to itself
+        if self.fleet is not None:  # cars held by other receivers stay online
+            await asyncio.to_thread(self.catalog.all_offline, self.receiver_id)
+            try:
+                await self.fleet.start(self._live_from_fleet)
+            except SegmentsUnavailable as exc:
+                raise ServiceUnavailable(str(exc)) from None
+        else:
+            self.catalog.all_offline()
+        if self.cfg.decode and self.fleet is None:  # before any car connects
             n = self.indexer.resume(await asyncio.to_thread(self._undecoded),
                                     await asyncio.to_thread(self.store.all_progress))
             if n:
@@ -231,8 +292,12 @@ class Receiver:
         if self.cfg.http_host is not None:
             await self._start_http(ctx)
         self._spawn(self._ticker())
-        log.info("cloud receiver on %s:%d (%s), data in %s", self.cfg.host, self.port,
-                 "TLS" if ctx else "plaintext, loopback", self.cfg.data_dir)
+        self._spawn(self._catalog_writer())
+        self._spawn(self._command_poller())
+        log.info("cloud receiver on %s:%d (%s), %s", self.cfg.host, self.port,
+                 "TLS" if ctx else "plaintext, loopback",
+                 f"fleet member {self.receiver_id}" if self.fleet else
+                 f"data in {self.cfg.data_dir}")
 
     @property
     def port(self) -> int:
@@ -282,15 +347,22 @@ class Receiver:
             task.cancel()
         if self._tasks:
             await asyncio.wait(self._tasks, timeout=5)
+        with contextlib.suppress(Exception):
+            await self._note_lengths()  # the last lengths
         await self.indexer.stop()
+        if self.fleet is not None:
+            await self.fleet.stop()
+        if self.leader is not None:
+            self.leader.close()
         if self._decode_lock is not None:
             self._decode_lock.close()
         self.store.close()
         self.catalog.close()
 
     def online(self) -> list[str]:
-        """Vehicles connected now."""
-        return sorted(self._live)
+        """Vehicles connected now (in a fleet: to any receiver, as the catalog said at the
+        last tick)."""
+        return sorted(self._live.keys() | self._fleet_online)
 
     def _store(self, vehicle: str) -> VehicleStore:
         store = self._stores.get(vehicle)
@@ -362,13 +434,13 @@ class Receiver:
             for h in helpers:
                 h.cancel()
             dec.close()  # its zstd contexts go now
-            if conn is not None and conn.catalog_due:
-                with contextlib.suppress(Exception):
-                    self._note_lengths(conn)
             if conn is not None and self._live.get(conn.vehicle) is conn:
                 del self._live[conn.vehicle]
-                with contextlib.suppress(Exception):
-                    self.catalog.vehicle_seen(conn.vehicle, online=False)
+                fenced = conn.segments is not None and conn.segments.lease is None
+                if not fenced:  # a fenced one's car is online at another receiver
+                    with contextlib.suppress(Exception):
+                        await asyncio.to_thread(self.catalog.vehicle_seen, conn.vehicle,
+                                                online=False, receiver=self.receiver_id)
             writer.close()
             with contextlib.suppress(Exception):
                 await asyncio.wait_for(writer.wait_closed(), 2)
@@ -387,23 +459,66 @@ class Receiver:
                 assert close.refusal is not None
                 old.writer.write(p.encode(close.refusal))
             old.writer.close()
-        store = self._store(vehicle)
         async with self._lock(vehicle):  # an evicted connection's write finishes first
-            complete = self.catalog.complete_lengths(vehicle)
-            # synced lengths; a key met first after a restart is fsynced (a thread)
-            lengths = await asyncio.to_thread(
-                lambda: {o.segment: store.length(o.segment) for o in hello.segments})
-        self.catalog.vehicle_seen(vehicle, online=True, peer=conn.peer,
-                                  software=hello.software, boot_id=hello.boot_id)
-        for o in hello.segments:
-            self.catalog.segment_update(vehicle, o.segment, lengths[o.segment],
-                                        offered=o.durable)
+            if self.fleet is not None:
+                complete, lengths = await self._take_over(conn, hello)
+            else:
+                store = self._store(vehicle)
+                complete = self.catalog.complete_lengths(vehicle)
+                # synced lengths; a key met first after a restart is fsynced (a thread)
+                lengths = await asyncio.to_thread(
+                    lambda: {o.segment: store.length(o.segment) for o in hello.segments})
+        await asyncio.to_thread(self._seen, conn, hello, lengths)
         welcome = conn.session.welcome(lengths, complete)
         if conn.session.zstd:
             dec.enable_decompression()  # the car's next frame may be compressed
         await self._send(conn, welcome)
         log.info("vehicle %s connected from %s (%d segments offered)", vehicle, conn.peer,
                  len(hello.segments))
+
+    def _seen(self, conn: _Conn, hello: p.Hello, lengths: Mapping[str, int]) -> None:
+        """The catalog notes the connection and what the car offers (a thread)."""
+        self.catalog.vehicle_seen(conn.vehicle, online=True, peer=conn.peer,
+                                  software=hello.software, boot_id=hello.boot_id,
+                                  receiver=self.receiver_id)
+        for o in hello.segments:
+            self.catalog.segment_update(conn.vehicle, o.segment, lengths[o.segment],
+                                        offered=o.durable)
+
+    async def _take_over(self, conn: _Conn, hello: p.Hello
+                         ) -> tuple[dict[str, int], dict[str, int]]:
+        """Fleet: lease the vehicle (fencing any older writer anywhere), read its lengths
+        from JetStream, bring the decoder's cache up to them; (complete, lengths)."""
+        assert self.fleet is not None
+        vehicle = conn.vehicle
+        conn.segments = segs = await self.fleet.take_over(vehicle)
+        complete = await asyncio.to_thread(self.catalog.complete_lengths, vehicle)
+        lengths = {o.segment: await segs.length(o.segment) for o in hello.segments}
+        if self.cfg.decode:
+            for key, n in lengths.items():
+                await self.fleet.cache_to(segs, key, n)
+                self.indexer.notify(vehicle, key, n)
+            self._spawn(self._resume_decoding(segs, set(lengths)))
+        return complete, lengths
+
+    async def _resume_decoding(self, segs: VehicleSegments, offered: set[str]) -> None:
+        """Fleet: segments of the vehicle that another receiver stored but did not finish
+        decoding (it died) are decoded here (from JetStream, through the cache)."""
+        assert self.fleet is not None
+        try:
+            rows = await asyncio.to_thread(self.catalog.segments, segs.vehicle)
+            progress = await asyncio.to_thread(self.store.all_progress)
+            for r in rows:
+                key = r["segment"]
+                done = progress.get((segs.vehicle, key))
+                if key in offered or (done is not None and (done.done or done.error)):
+                    continue
+                n = await segs.length(key)
+                if n and (done is None or done.offset < n):
+                    await self.fleet.cache_to(segs, key, n)
+                    self.indexer.notify(segs.vehicle, key, n)
+        except (OSError, ProtocolError) as exc:
+            log.warning("vehicle %s: resuming decoding failed: %s", segs.vehicle, exc)
 
     async def _send(self, conn: _Conn, msg: p.Message) -> None:
         conn.writer.write(p.encode(msg, max_frame=conn.session.peer_max_frame))
@@ -450,20 +565,31 @@ class Receiver:
         async with self._lock(conn.vehicle):
             if conn.evicted:
                 return False
+            if self._catalog_down:  # no ACK while the catalog is down: back-pressure
+                self._refuse(conn.writer, conn.peer, conn.session.refuse(
+                    "shutdown", f"cloud catalog unavailable ({self._catalog_down}); retry"))
+                return False
             try:
-                durable, written, carried = await asyncio.to_thread(self._store_append,
-                                                                    conn, store, msg)
+                if conn.segments is not None:
+                    durable, written, carried = await self._fleet_append(conn, msg)
+                else:
+                    durable, written, carried = await asyncio.to_thread(
+                        self._store_append, conn, store, msg)
                 self.data_bytes_in += carried
+                if written:
+                    conn.appended_bytes += written
+                    self._due.setdefault(conn.vehicle, {})[msg.segment] = durable
+                    if time.monotonic() - self._catalog_t >= CATALOG_LAG_S:
+                        await self._note_lengths()  # else the writer does, within 1 s
+            except Fenced as exc:
+                log.warning("vehicle %s: %s", conn.vehicle, exc)
+                self._refuse(conn.writer, conn.peer, conn.session.evict())
+                return False
             except (p.CodingError, p.FrameLimitError, OffsetError, LimitError, OSError) as exc:
                 self._refuse(conn.writer, conn.peer, self._store_failure(conn, msg, exc))
                 return False
-            if written:
-                conn.appended_bytes += written
-                conn.catalog_due[msg.segment] = durable
-                if time.monotonic() - conn.catalog_t >= CATALOG_LAG_S:
-                    self._note_lengths(conn)
-                if self.cfg.decode:
-                    self.indexer.notify(conn.vehicle, msg.segment, durable)
+            if written and self.cfg.decode:
+                self.indexer.notify(conn.vehicle, msg.segment, durable)
         await self._send(conn, conn.session.stored(msg.segment, durable).message)
         return True
 
@@ -480,36 +606,103 @@ class Receiver:
         log.error("vehicle %s: storing %s failed: %s", conn.vehicle, msg.segment, exc)
         return s.refuse("shutdown", f"cloud storage failed: {exc}")
 
-    def _note_lengths(self, conn: _Conn) -> None:
-        """Write the lengths stored since the last note to the catalog (one per key)."""
-        for key, n in conn.catalog_due.items():
-            self.catalog.segment_update(conn.vehicle, key, n)
-        if conn.catalog_due:
-            self.catalog.vehicle_touched(conn.vehicle)  # last seen: its newest data
-        conn.catalog_due.clear()
-        conn.catalog_t = time.monotonic()
+    async def _note_lengths(self) -> None:
+        """Write the lengths stored since the last note to the catalog, every car's in one
+        transaction; while that fails the cars are refused (see _append)."""
+        due, self._due = self._due, {}
+        self._catalog_t = time.monotonic()
+        if not due:
+            return
+        try:
+            await asyncio.to_thread(self.catalog.note_lengths, due)
+        except Exception as exc:
+            for vehicle, keys in due.items():  # newer lengths, noted meanwhile, win
+                self._due[vehicle] = {**keys, **self._due.get(vehicle, {})}
+            if not self._catalog_down:
+                log.error("catalog writes failing (refusing data until they work): %s", exc)
+            self._catalog_down = str(exc) or type(exc).__name__
+            return
+        if self._catalog_down:
+            log.warning("catalog writes work again")
+        self._catalog_down = ""
+
+    async def _catalog_writer(self) -> None:
+        """The lengths every CATALOG_LAG_S (the files, or JetStream, are the truth)."""
+        while True:
+            await asyncio.sleep(CATALOG_LAG_S)
+            if time.monotonic() - self._catalog_t >= CATALOG_LAG_S:
+                await self._note_lengths()
+
+    async def _command_poller(self) -> None:
+        """Every connected car's pending commands in one query per poll (not one per car),
+        handed to each connection's sender."""
+        while True:
+            await asyncio.sleep(self.cfg.command_poll_s)
+            conns = list(self._live.values())
+            if not conns:
+                continue
+            try:
+                pending = await asyncio.to_thread(self.catalog.pending_for,
+                                                  [c.vehicle for c in conns])
+            except Exception as exc:  # the catalog is down: next poll
+                log.info("pending commands not read: %s", exc)
+                continue
+            for c in conns:
+                c.pending = pending.get(c.vehicle, [])
+                c.commands_polled.set()
+
+    def _expand(self, conn: _Conn, msg: p.Append | p.AppendCoded) -> p.Append:
+        """A coded APPEND's data re-created exactly (under the vehicle lock)."""
+        if isinstance(msg, p.AppendCoded):
+            if conn.recompressor is None:
+                conn.recompressor = zstandard.ZstdCompressor(level=p.RECODE_LEVEL)
+            return msg.expand(self.cfg.max_frame, conn.recompressor)
+        return msg
 
     def _store_append(self, conn: _Conn, store: VehicleStore,
                       msg: p.Append | p.AppendCoded) -> tuple[int, int, int]:
         """(durable, written, bytes carried) after re-creating a coded APPEND's data (a
         worker thread, under the vehicle lock)."""
-        if isinstance(msg, p.AppendCoded):
-            if conn.recompressor is None:
-                conn.recompressor = zstandard.ZstdCompressor(level=p.RECODE_LEVEL)
-            msg = msg.expand(self.cfg.max_frame, conn.recompressor)
+        msg = self._expand(conn, msg)
         return (*store.append(msg.segment, msg.offset, msg.data), len(msg.data))
+
+    async def _fleet_append(self, conn: _Conn, msg: p.Append | p.AppendCoded
+                            ) -> tuple[int, int, int]:
+        """Fleet: into JetStream (fenced; acknowledged once stored and synced), then into
+        the decoder's cache; (durable, written, bytes carried)."""
+        assert conn.segments is not None and self.fleet is not None
+        plain = await asyncio.to_thread(self._expand, conn, msg) \
+            if isinstance(msg, p.AppendCoded) else msg
+        durable, written = await conn.segments.append(plain.segment, plain.offset, plain.data)
+        if written and self.cfg.decode:
+            tail = plain.data[len(plain.data) - written:]
+            cache = self.fleet.cache
+            if not await asyncio.to_thread(cache.put, conn.vehicle, plain.segment,
+                                           durable - written, tail):
+                await self.fleet.cache_to(conn.segments, plain.segment, durable)
+        return durable, written, len(plain.data)
 
     async def _seal(self, conn: _Conn, store: VehicleStore, msg: p.Seal) -> None:
         async with self._lock(conn.vehicle):
             if conn.evicted:
                 return
-            why = await asyncio.to_thread(store.verify, msg.segment, msg.length, msg.sha256)
-            if not why:
-                conn.catalog_due.pop(msg.segment, None)
-                self.catalog.segment_complete(conn.vehicle, msg.segment, msg.length,
+            if conn.segments is not None:
+                why = await conn.segments.verify(msg.segment, msg.length, msg.sha256)
+            else:
+                why = await asyncio.to_thread(store.verify, msg.segment, msg.length,
                                               msg.sha256)
+            if not why:
+                self._due.get(conn.vehicle, {}).pop(msg.segment, None)
+                await asyncio.to_thread(self.catalog.segment_complete, conn.vehicle,
+                                        msg.segment, msg.length, msg.sha256)
                 if self.cfg.decode:
                     self.indexer.notify(conn.vehicle, msg.segment, msg.length)
+                if conn.segments is not None:  # the stream keeps only unsealed bytes
+                    try:
+                        await conn.segments.compact(msg.segment)
+                    except OSError as exc:
+                        log.warning("vehicle %s: compacting %s failed (kept in the "
+                                    "stream): %s", conn.vehicle, msg.segment, exc)
         if why:
             log.warning("vehicle %s: seal of %s refused: %s", conn.vehicle, msg.segment, why)
         else:
@@ -525,13 +718,17 @@ class Receiver:
     async def _commander(self, conn: _Conn) -> None:
         """Send pending commands now and again until they are answered or expire."""
         try:
+            with contextlib.suppress(Exception):  # on connect: its own, at once
+                conn.pending = await asyncio.to_thread(self.catalog.pending_commands,
+                                                       conn.vehicle)
             while not conn.evicted:
-                pending = self.catalog.pending_commands(conn.vehicle)
-                for cmd in conn.session.commands_due(pending, time.monotonic()):
+                for cmd in conn.session.commands_due(conn.pending, time.monotonic()):
                     await self._send(conn, cmd)
-                    self.catalog.command_sent(cmd.id)
+                    with contextlib.suppress(Exception):
+                        await asyncio.to_thread(self.catalog.command_sent, cmd.id)
                     log.info("sent command %s (%s) to %s", cmd.id, cmd.kind, conn.vehicle)
-                await asyncio.sleep(self.cfg.command_poll_s)
+                await conn.commands_polled.wait()  # the poller's next round
+                conn.commands_polled.clear()
         except asyncio.CancelledError:
             raise
         except Exception as exc:
@@ -552,9 +749,16 @@ class Receiver:
     def _decoded(self, result: JobResult) -> None:
         """A decode job's records and events: the live stream, the counters."""
         if result.live:
-            self.hub.publish(result.vehicle, result.live)
+            if self.fleet is not None:
+                self.fleet.publish_live(result.vehicle, result.live)
+            else:
+                self.hub.publish(result.vehicle, result.live)
         if result.events:
             self._alerted(result.events)
+
+    def _live_from_fleet(self, vehicle: str, topic: str, body: bytes) -> None:
+        """A record some receiver of the fleet decoded: to this receiver's live clients."""
+        self.hub.publish(vehicle, [(topic, body)])
 
     def _alerted(self, events: list[AlertEvent]) -> None:
         """Alert events (already stored): counted, logged, pushed live."""
@@ -563,9 +767,12 @@ class Receiver:
                 self.alerts_raised += 1
             log.log(logging.WARNING if e.state == "raised" else logging.INFO,
                     "alert %s %s: %s", e.state, e.rule, e.message)
-            self.hub.publish(e.vehicle, [("/alerts", orjson.dumps(
-                {"vehicle": e.vehicle, "topic": "/alerts", "t_ns": e.t_ns,
-                 "data": e.to_obj()}))])
+            item = [("/alerts", orjson.dumps({"vehicle": e.vehicle, "topic": "/alerts",
+                                              "t_ns": e.t_ns, "data": e.to_obj()}))]
+            if self.fleet is not None:
+                self.fleet.publish_live(e.vehicle, item)
+            else:
+                self.hub.publish(e.vehicle, item)
 
     async def _ticker(self) -> None:
         """The offline rule every second; retention now and then."""
@@ -573,9 +780,13 @@ class Receiver:
         while True:
             await asyncio.sleep(TICK_S)
             try:
-                if self.offline_alerts is not None:
+                if self.offline_alerts is not None or self.fleet is not None:
                     vehicles = await asyncio.to_thread(self.catalog.vehicles)
-                    online = set(self._live)
+                    if self.fleet is not None:
+                        self._fleet_online = {v["id"] for v in vehicles if v["online"]}
+                leading = self.leader is None or await asyncio.to_thread(self.leader.held)
+                if self.offline_alerts is not None and leading:
+                    online = set(self.online())
                     events = self.offline_alerts.tick(
                         {v["id"]: (v["id"] in online, v["last_seen_ns"]) for v in vehicles},
                         time.time_ns())
@@ -583,7 +794,8 @@ class Receiver:
                         await asyncio.to_thread(self.store.add_events, events)
                         self._alerted(events)
                 keep = self.cfg.decoded_retention_s
-                if keep and self.cfg.decode and time.monotonic() - last_prune > PRUNE_EVERY_S:
+                if keep and self.cfg.decode and leading and \
+                        time.monotonic() - last_prune > PRUNE_EVERY_S:
                     last_prune = time.monotonic()
                     gone = await self.indexer.prune(time.time_ns() - int(keep * 1e9))
                     if gone:
@@ -601,7 +813,8 @@ class Receiver:
                 "decode": {"enabled": self.cfg.decode, "backlog_bytes": ix.backlog_bytes,
                            "jobs": ix.jobs, "records": ix.records,
                            "failures": ix.failures, "worker_restarts": ix.restarts},
-                "live": {"clients": len(self.hub), "dropped": self.hub.dropped_clients}}
+                "live": {"clients": len(self.hub), "dropped": self.hub.dropped_clients},
+                **({"fleet": self.fleet.health()} if self.fleet is not None else {})}
 
     def _stored_figures(self) -> tuple[list[dict[str, Any]], dict[str, int],
                                        dict[str, int | None], int]:

@@ -11,7 +11,7 @@ from pathlib import Path
 from cloud import commands
 from cloud.alerts import default_alerts, load_alerts
 from cloud.auth import load_api_tokens
-from cloud.export import export
+from cloud.export import export, export_fleet
 from cloud.receiver import ReceiverConfig, load_tokens, serve
 from cloud.reindex import reindex
 from gateway.cli.arguments import host_port
@@ -61,7 +61,12 @@ def cmd_serve(args: argparse.Namespace) -> int:
         alerts=load_alerts(Path(args.alerts)) if args.alerts else default_alerts(),
         api_tokens=load_api_tokens(Path(args.api_tokens)) if args.api_tokens else None,
         http_rate=args.http_rate,
-        decoded_retention_s=args.retention_days * 86400 if args.retention_days else None)
+        decoded_retention_s=args.retention_days * 86400 if args.retention_days else None,
+        db_url=args.db, nats_url=args.nats, receiver_id=args.receiver_id or "",
+        nats_replicas=args.nats_replicas,
+        nats_ca=Path(args.nats_ca) if args.nats_ca else None,
+        nats_cert=Path(args.nats_cert) if args.nats_cert else None,
+        nats_key=Path(args.nats_key) if args.nats_key else None)
     if cfg.tokens is None:
         log.warning(
             "no --tokens file: any vehicle id is accepted without a token")
@@ -77,7 +82,12 @@ def cmd_reindex(args: argparse.Namespace) -> int:
 
 def cmd_export(args: argparse.Namespace) -> int:
     """Copy a vehicle's segments out; print what was written as JSON."""
-    report = export(Path(args.data), args.vehicle, Path(args.out_dir))
+    if (args.db is None) != (args.nats is None):
+        raise ConfigError("a fleet's copy needs both --db and --nats")
+    if args.db is not None:
+        report = export_fleet(args.db, args.nats, args.vehicle, Path(args.out_dir))
+    else:
+        report = export(Path(args.data), args.vehicle, Path(args.out_dir))
     print(json.dumps(report.to_json_obj()))
     return 0
 
@@ -93,8 +103,12 @@ def cmd_send(args: argparse.Namespace) -> int:
             cmd_args = json.loads(args.json) if args.json else {}
         except ValueError as exc:
             raise ConfigError(f"command arguments are not JSON: {exc}") from None
-    queued = commands.queue(Path(args.data), args.vehicle, args.kind, cmd_args,
-                            args.expires)
+    if args.db is not None:
+        queued = commands.queue_fleet(args.db, args.vehicle, args.kind, cmd_args,
+                                      args.expires)
+    else:
+        queued = commands.queue(Path(args.data), args.vehicle, args.kind, cmd_args,
+                                args.expires)
     print(json.dumps(queued.to_obj()))
     return 0
 
@@ -110,7 +124,24 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     s.add_argument("--listen", type=host_port, default=("127.0.0.1", 7700),
                    metavar="HOST:PORT", help="where to listen (default 127.0.0.1:7700; "
                    "port 0 picks one, printed as JSON on stdout)")
-    s.add_argument("--data", required=True, metavar="DIR", help="where the copies go")
+    s.add_argument("--data", required=True, metavar="DIR",
+                   help="where the copies go (with --db/--nats: only a local cache for "
+                   "decoding)")
+    s.add_argument("--db", metavar="URL", help="fleet: PostgreSQL (postgresql://...) holding "
+                   "catalog, commands, decoded series and alerts for every receiver")
+    s.add_argument("--nats", metavar="URL", help="fleet: NATS with JetStream (nats://...) "
+                   "holding segment bytes and carrying the live records; any receiver "
+                   "then serves any car (docs/FLEET.md)")
+    s.add_argument("--receiver-id", metavar="NAME", help="this receiver's name in the "
+                   "fleet's leases and catalog (default HOST-PID)")
+    s.add_argument("--nats-replicas", type=int, default=1, choices=(1, 3, 5), metavar="N",
+                   help="JetStream replicas of the segment streams (1 default; 3 on a "
+                   "3-node cluster)")
+    s.add_argument("--nats-ca", metavar="F", help="CA (PEM) of a tls:// NATS cluster "
+                   "(default: the system's CAs)")
+    s.add_argument("--nats-cert", metavar="F", help="client certificate (PEM) for a NATS "
+                   "cluster that verifies clients")
+    s.add_argument("--nats-key", metavar="F", help="its private key (PEM)")
     s.add_argument("--tls-cert", metavar="F", help="server certificate chain (PEM)")
     s.add_argument("--tls-key", metavar="F", help="server private key (PEM)")
     s.add_argument("--tls-client-ca", metavar="F", help="also accept client certificates "
@@ -167,6 +198,8 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     s.add_argument("out_dir", metavar="OUT_DIR")
     s.add_argument("--data", default=DEFAULT_DATA, metavar="DIR",
                    help=f"the receiver's --data (default {DEFAULT_DATA})")
+    s.add_argument("--db", metavar="URL", help="a fleet's PostgreSQL (with --nats)")
+    s.add_argument("--nats", metavar="URL", help="a fleet's NATS JetStream (with --db)")
     s.set_defaults(func=cmd_export)
 
     s = sub.add_parser("send", help="queue a command for a vehicle",
@@ -182,6 +215,8 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
                    "for twin-model the model file")
     s.add_argument("--data", default=DEFAULT_DATA, metavar="DIR",
                    help=f"the receiver's --data (default {DEFAULT_DATA})")
+    s.add_argument("--db", metavar="URL", help="queue in a fleet's PostgreSQL instead "
+                   "(any receiver delivers it)")
     s.add_argument("--expires", type=float, metavar="S",
                    help="drop the command if not delivered within S seconds")
     s.set_defaults(func=cmd_send)

@@ -25,3 +25,7 @@ class DeviceError(SungateError):
 
 class LogError(SungateError):
     """A log file is unreadable beyond repair or a log path is wrong."""
+
+
+class ServiceUnavailable(SungateError):
+    """A server the command needs (a fleet's PostgreSQL or NATS) did not answer."""

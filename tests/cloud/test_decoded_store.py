@@ -1,5 +1,5 @@
-"""The decoded store's contract, run on every backend (SQLite here; the fleet adds
-PostgreSQL to ``BACKENDS`` and the same tests run on it)."""
+"""The decoded store's contract, run on every backend in ``BACKENDS`` (SQLite and
+PostgreSQL: the same tests; PostgreSQL's own layout is in test_pg_decoded.py)."""
 
 from __future__ import annotations
 
@@ -14,16 +14,14 @@ from hypothesis import strategies as st
 from cloud.alerts import AlertEvent
 from cloud.decoded_sqlite import SqliteStore
 from cloud.decoded_store import Decoded, DecodedStore, NotFound, Progress, numeric_fields
-from tests.pg_server import new_database, postgres
+from tests.pg_server import new_database, shared_postgres
 
 SEG = "s1/seg-000001.mcap"
 
 
-@pytest.fixture(scope="session")
-def pg_url() -> Iterator[str]:
-    pytest.importorskip("psycopg", reason="psycopg is not installed (a runtime dependency)")
-    with postgres() as url:
-        yield url
+@pytest.fixture
+def pg_url(request: pytest.FixtureRequest) -> str:
+    return shared_postgres(request)  # one server for every module that asks
 
 
 def _sqlite(request: pytest.FixtureRequest, tmp_path: Path) -> DecodedStore:
