@@ -96,12 +96,14 @@ def part_cars(root: Path, procs: bench_cloud.Processes, db_root: str, nats: Nats
     ready.set()
     time.sleep(6.0)  # connected, start-up bursts sent (the schedule runs 10 s after them)
     assert nats.proc is not None
+    b0 = stored_bytes(db)
     r0 = [tree_cpu(p.pid) for p, _, _ in rxs]
     n0, g0 = bench_cloud._own_cpu(nats.proc.pid), named_cpu("postgres")
     t0 = time.perf_counter()
     time.sleep(6.0)
     wall = time.perf_counter() - t0
     r1 = [tree_cpu(p.pid) for p, _, _ in rxs]
+    b1 = stored_bytes(db)
     n1, g1 = bench_cloud._own_cpu(nats.proc.pid), named_cpu("postgres")
     for proc in loads:
         proc.join(120)
@@ -110,7 +112,17 @@ def part_cars(root: Path, procs: bench_cloud.Processes, db_root: str, nats: Nats
     for p, _, _ in rxs:
         procs.end(p)
     return {"receiver_share": sum(shares), "max_share": max(shares),
+            "stored_rate": (b1 - b0) / wall,
             "nats_share": (n1 - n0) / wall, "pg_share": bench_cloud.cpu_delta(g0, g1) / wall}
+
+
+def stored_bytes(db: str) -> int:
+    """Segment bytes the fleet's catalog holds (lags the ACKs by at most a second)."""
+    import psycopg
+
+    with psycopg.connect(db, autocommit=True) as c:
+        row = c.execute("SELECT COALESCE(SUM(length), 0) FROM segments").fetchone()
+    return int(row[0]) if row else 0
 
 
 def holder(http: int) -> tuple[str | None, int]:
@@ -191,15 +203,20 @@ def main() -> None:
                 frames = bench_uplink.coded_frames(segment, boundaries, 10.0, 10.0)
                 print(f"1. {cars} simulated reference cars (protocol 2) over N fleet "
                       "receivers (--no-decode), JetStream with sync_interval: always")
+                per_car = sum(b for t, b, _ in frames if t > 0) / 10.0  # MCAP B/s, steady
                 one = None
                 for n in counts:
                     r = part_cars(root, procs, pg, nats, frames, cars, n)
-                    per_core = cars / r["receiver_share"]
+                    # the cars actually served in the window (a starved load process
+                    # sends less): stored bytes over one reference car's rate
+                    served = r["stored_rate"] / per_car
+                    per_core = served / r["receiver_share"]
                     one = one or per_core
-                    print(f"   N={n}: receivers {r['receiver_share'] * 100:.0f} % of a core "
-                          f"in all (busiest {r['max_share'] * 100:.0f} %) -> "
-                          f"{per_core:.0f} cars per receiver core ({per_core / one:.2f} x "
-                          f"N=1); nats-server {r['nats_share'] * 100:.0f} %, PostgreSQL "
+                    print(f"   N={n}: {served:.0f} cars' worth of bytes stored/s; receivers "
+                          f"{r['receiver_share'] * 100:.0f} % of a core in all (busiest "
+                          f"{r['max_share'] * 100:.0f} %) -> {per_core:.0f} cars per receiver "
+                          f"core ({per_core / one:.2f} x N=1); nats-server "
+                          f"{r['nats_share'] * 100:.0f} %, PostgreSQL "
                           f"{r['pg_share'] * 100:.0f} % of a core", flush=True)
                 print("2. failover: the receiver holding a `run --mock` car SIGKILLed")
                 times = part_failover(root, procs, pg, nats, kills)

@@ -1,5 +1,6 @@
-"""``sungate cloud serve|send|reindex``: run the receiver, queue a command for a vehicle,
-rebuild the decoded store from the MCAP copies."""
+"""``sungate cloud serve|send|reindex|export``: run the receiver (alone, or one of a fleet),
+queue a command for a vehicle, rebuild the decoded store from the MCAP copies, copy a
+vehicle's segments out."""
 
 from __future__ import annotations
 
@@ -120,7 +121,10 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
                        description="Receives the cars' MCAP segments over the uplink protocol "
                        "(docs/protocols/uplink.md) and stores them under DIR/<vehicle>/"
                        "<session>/, byte-identical to the car's. Without TLS options it "
-                       "refuses to listen on a non-loopback address.")
+                       "refuses to listen on a non-loopback address. With --db and --nats it "
+                       "is one receiver of a fleet: the bytes go to NATS JetStream, the "
+                       "catalog, commands and series to PostgreSQL, and any receiver serves "
+                       "any car (docs/FLEET.md).")
     s.add_argument("--listen", type=host_port, default=("127.0.0.1", 7700),
                    metavar="HOST:PORT", help="where to listen (default 127.0.0.1:7700; "
                    "port 0 picks one, printed as JSON on stdout)")
