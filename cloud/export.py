@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from cloud.catalog import CATALOG_NAME, Catalog
+from cloud.catalog import CATALOG_NAME, Catalog, CatalogStore
 from gateway.core.errors import ConfigError
 from gateway.uplink.protocol import check_id
 
@@ -42,20 +42,12 @@ class ExportReport:
 
 def export(data_dir: Path, vehicle: str, out_dir: Path) -> ExportReport:
     """Copy every segment of ``vehicle`` under ``data_dir`` to ``out_dir``."""
-    try:
-        check_id(vehicle, "vehicle id")
-    except Exception as exc:
-        raise ConfigError(str(exc)) from None
+    _check_vehicle(vehicle)
     data_dir, out_dir = Path(data_dir), Path(out_dir)
     if not (data_dir / CATALOG_NAME).is_file():
         raise ConfigError(f"{data_dir}: not a receiver's --data (no {CATALOG_NAME})")
-    catalog = Catalog(data_dir)
-    try:
-        if not catalog.vehicle_known(vehicle):
-            raise ConfigError(f"{data_dir}: no vehicle {vehicle!r} in the catalog")
-        rows = catalog.segments(vehicle)
-    finally:
-        catalog.close()
+    rows = _segment_rows(Catalog(data_dir), vehicle, f"{data_dir}: no vehicle {vehicle!r} "
+                         "in the catalog")
     report = ExportReport(vehicle, str(out_dir))
     for row in rows:
         key = row["segment"]
@@ -66,6 +58,24 @@ def export(data_dir: Path, vehicle: str, out_dir: Path) -> ExportReport:
             _write(out_dir / vehicle / key, lambda g, f=f: shutil.copyfileobj(f, g, 1 << 20))
         _note(report, row, out_dir / vehicle / key)
     return report
+
+
+def _check_vehicle(vehicle: str) -> None:
+    """A bad vehicle id is the user's error (ConfigError), said before any I/O."""
+    try:
+        check_id(vehicle, "vehicle id")
+    except Exception as exc:
+        raise ConfigError(str(exc)) from None
+
+
+def _segment_rows(catalog: CatalogStore, vehicle: str, unknown: str) -> list[dict[str, Any]]:
+    """``vehicle``'s segment rows from ``catalog`` (closed after); ``unknown`` if none."""
+    try:
+        if not catalog.vehicle_known(vehicle):
+            raise ConfigError(unknown)
+        return catalog.segments(vehicle)
+    finally:
+        catalog.close()
 
 
 def _write(dest: Path, fill: Any) -> None:
@@ -89,17 +99,9 @@ def export_fleet(db_url: str, nats_url: str, vehicle: str, out_dir: Path) -> Exp
     from cloud.catalog_pg import PgCatalog
     from cloud.segments_js import JetStreamSegments, connect
 
-    try:
-        check_id(vehicle, "vehicle id")
-    except Exception as exc:
-        raise ConfigError(str(exc)) from None
-    catalog = PgCatalog(db_url)
-    try:
-        if not catalog.vehicle_known(vehicle):
-            raise ConfigError(f"no vehicle {vehicle!r} in the fleet's catalog")
-        rows = catalog.segments(vehicle)
-    finally:
-        catalog.close()
+    _check_vehicle(vehicle)
+    rows = _segment_rows(PgCatalog(db_url), vehicle,
+                         f"no vehicle {vehicle!r} in the fleet's catalog")
     out_dir = Path(out_dir)
     report = ExportReport(vehicle, str(out_dir))
 
