@@ -161,7 +161,7 @@ def test_commands_and_live_through_any_receiver(procs, tmp_path, fleet):
     ra, rb = (Receiver(procs, tmp_path, n, db, nats.url) for n in ("ra", "rb"))
     car = tmp_path / "car"
     car_proc = procs.start("run", "--mock", "--data", str(car), "--cloud",
-                           f"127.0.0.1:{ra.port}", "--duration", "12",
+                           f"127.0.0.1:{ra.port}", "--duration", "20",
                            "--drain-timeout", "30")
     assert _wait(lambda: _holder(rb), 30, "the car never connected") == "ra"
     # a command queued through rb (the car is on ra) is applied once
@@ -173,12 +173,13 @@ def test_commands_and_live_through_any_receiver(procs, tmp_path, fleet):
         assert r.status == 202
         cmd_id = json.load(r)["id"]
 
-    async def listen(seconds: float) -> list[dict[str, Any]]:
+    async def listen(seconds: float, enough: int) -> list[dict[str, Any]]:
+        """Live records through rb until ``enough`` of them or ``seconds`` passed."""
         got: list[dict[str, Any]] = []
         url = f"ws://127.0.0.1:{rb.http}/api/v1/live?vehicle={VEHICLE}"
         async with aiohttp.ClientSession() as session, session.ws_connect(url) as ws:
             end = asyncio.get_running_loop().time() + seconds
-            while (left := end - asyncio.get_running_loop().time()) > 0:
+            while len(got) < enough and (left := end - asyncio.get_running_loop().time()) > 0:
                 try:
                     msg = await ws.receive(timeout=left)
                 except TimeoutError:
@@ -187,7 +188,7 @@ def test_commands_and_live_through_any_receiver(procs, tmp_path, fleet):
                     break
                 got.append(json.loads(msg.data))
         return got
-    live = asyncio.run(listen(5.0))
+    live = asyncio.run(listen(20.0, 200))
     assert car_proc.wait(90) == 0, car_proc.stderr.read()[-3000:]
     # live records seen through rb, in the order of the car's log
     messages = [m for seg in sorted((car / VEHICLE).glob("*/seg-*.mcap"))
