@@ -185,6 +185,8 @@ def test_a_batch_never_outgrows_the_os_buffer(pty_pair):
         finally:
             stop.set()
             writer.join()
-        assert bus.batch_s < 0.03  # BATCH_BUDGET_BYTES at that rate: ~12 ms
+        # BATCH_BUDGET_BYTES at that rate: ~12 ms, well below the 50 ms asked for (a
+        # loaded machine writes slower, so the bound is the one asked for, not 12 ms)
+        assert bus.batch_s < 0.05
     finally:
         bus.shutdown()
