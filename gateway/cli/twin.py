@@ -85,6 +85,7 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
                    "default: the [twin.car] the gateway recorded in the log, else built-in)")
     p.add_argument("--json", type=Path, metavar="FILE", help="write the fit metrics here")
     p.set_defaults(func=run_fit)
+    _add_battery_parser(sub)
 
 
 def _common(p: argparse.ArgumentParser, car_default: str) -> None:
@@ -356,3 +357,82 @@ def run_fit(args: argparse.Namespace) -> int:
 def _write_json(path: Path | None, obj: Any) -> None:
     if path is not None:
         path.write_text(json.dumps(obj, indent=2, default=str) + "\n")
+
+
+# -- sungate twin battery: the cell model on lab data (18650PF CSV format) -------------------
+
+def _add_battery_parser(sub: Any) -> None:
+    p = sub.add_parser("battery", help="fit the 2RC + hysteresis cell model on lab CSVs",
+                       description="Fits the cell model on the --train files (OCV(SOC, T) "
+                       "from the relaxed HPPC rest voltages with the C/20 test's shape, "
+                       "hysteresis from the C/20 test, R0/R1/C1/R2/C2 tables over SOC and T "
+                       "from HPPC tests, drive cycles to refine it, SOC and the RC currents "
+                       "from the tester's Ah counter; a residual SVR only if it wins on a "
+                       "time-ordered validation) and prints its terminal-voltage RMSE on the "
+                       "--test files (CSV: time_s,current_a,voltage_v,temperature_c,"
+                       "discharged_ah,soc_cc; current positive on discharge; each file "
+                       "starts full).")
+    p.add_argument("--train", nargs="+", required=True, type=Path, metavar="CSV")
+    p.add_argument("--test", nargs="+", required=True, type=Path, metavar="CSV")
+    p.add_argument("--json", action="store_true", help="print the result as JSON")
+    p.add_argument("--soc", choices=("counter", "current"), default="counter",
+                   help="SOC by Coulomb counting from the file's start: the tester's Ah "
+                   "counter (default) or the logged current integrated")
+    p.add_argument("--no-residual", action="store_true",
+                   help="do not try the residual SVR")
+    p.set_defaults(func=run_battery)
+
+
+def run_battery(args: argparse.Namespace) -> int:
+    """``sungate twin battery --train CSV... --test CSV... [--json]``."""
+    from twin_runtime.cell_data import CellDataError, read_cell_csv
+    from twin_runtime.cell_fit import CellFitError, evaluate, fit_cell_model
+
+    same = {p.resolve() for p in args.train} & {p.resolve() for p in args.test}
+    if same:
+        return _fail("battery", f"{sorted(same)[0]}: a test file is also a training file "
+                     "(the model is never fitted on what it is tested on)")
+    try:
+        train = [read_cell_csv(p) for p in args.train]
+        test = [read_cell_csv(p) for p in args.test]
+    except CellDataError as exc:
+        return _fail("battery", str(exc))
+    try:
+        model = fit_cell_model(train, soc_source=args.soc,
+                               try_residual=not args.no_residual)
+    except (CellFitError, ValueError) as exc:
+        return _fail("battery", f"cannot fit from {len(train)} file(s): {exc}")
+    ev = evaluate(model, test)
+    info = model.info
+    out: dict[str, Any] = {
+        "rmse_mv": round(ev["rmse_mv"], 2),
+        "model": {"kind": "2RC ECM + one-state hysteresis (+ a third, fast RC pair)",
+                  "parts": model.parts,
+                  "soc": args.soc, "capacity_ah": round(model.params.capacity_ah, 4),
+                  "residual_svr": model.residual is not None,
+                  "params": model.params.to_dict()},
+        "per_file": [{**f, "rmse_mv": round(f["rmse_mv"], 2),
+                      "max_abs_mv": round(f["max_abs_mv"], 1)} for f in ev["per_file"]],
+        "fit_s": round(info["fit_s"], 2), "step_us": round(ev["step_us"], 2),
+        "train": info["train"], "refine": info.get("refine"),
+        "validation": info.get("validation"), "ocv": info.get("ocv"),
+        "entropic": info.get("entropic"),
+        "hppc": {k: info.get(k) for k in ("hppc_temperatures_c", "hppc_pulses_fitted",
+                                          "hppc_pulse_fit_rmse_mv_median")}}
+    if args.json:
+        print(json.dumps(out, indent=2, default=str))
+        return EXIT_OK
+    print(f"model: {', '.join(model.parts)}; SOC from the {args.soc}")
+    print(f"trained on: {', '.join(p.name for p in args.train)}")
+    val = info.get("validation")
+    if isinstance(val, dict):
+        print(f"residual SVR: {val['residual_svr']} (validation {val['split']}: ECM "
+              f"{val['ecm_rmse_mv']:.1f} mV, ECM + SVR {val['ecm_plus_svr_rmse_mv']:.1f} mV)")
+    print(f"{'test file':36s}{'RMSE mV':>10s}{'max mV':>10s}{'T °C':>14s}{'samples':>9s}")
+    for f in out["per_file"]:
+        t_lo, t_hi = f["temperature_c"]
+        print(f"{f['file']:36s}{f['rmse_mv']:>10.1f}{f['max_abs_mv']:>10.0f}"
+              f"{f'{t_lo:.1f}-{t_hi:.1f}':>14s}{f['samples']:>9d}")
+    print(f"{'all test files':36s}{out['rmse_mv']:>10.1f}")
+    print(f"fit {out['fit_s']:.1f} s; one model step {out['step_us']:.1f} µs")
+    return EXIT_OK
