@@ -6,7 +6,7 @@ STAMP  := $(VENV)/.installed-test
 
 CHROMIUM ?= /usr/bin/chromium
 
-.PHONY: venv demo test check soak bench lint clean system-packages fuzz
+.PHONY: venv demo test check soak bench lint clean system-packages fuzz sweep
 
 $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -53,6 +53,13 @@ fuzz: $(STAMP)
 	PY=$(PY) sh tests/fuzz/campaign.sh $(FUZZ_SECONDS) $(FUZZ_JOBS)
 	$(PY) tests/fuzz/summarize.py
 	$(PY) -m pytest -q tests/fuzz
+
+# The twin's randomized validation sweep (issue #18, docs/TWIN.md): 40 seeded random cars,
+# each a full `sungate demo` run at 30x, one at a time; files and results in build/sweep/.
+SWEEP_ARGS ?= --count 40 --duration 1800 --speedup 30 --jobs 1
+sweep: $(STAMP)
+	$(PY) bench/bench_sweep.py $(SWEEP_ARGS) --builtin paper-track-40kmh \
+	    --dir build/sweep --json build/sweep/results.json
 
 bench: $(STAMP)
 	$(VENV)/bin/sungate bench

@@ -159,16 +159,23 @@ class Scenario:
     run: RunConfig = RunConfig()
     plant: PlantConfig = PlantConfig()
 
-    def team_car(self) -> dict[str, float]:
+    def team_car(self) -> dict[str, float | int | str]:
         """The car as its team knows it, as ``[twin.car]`` values: the datasheet and scale
-        figures of ``[vehicle]`` (mass, aero, wheel, motor, array, pack). Never the
-        ``[plant]`` truth, nor this surface's rolling coefficient or the auxiliary load:
-        the twin keeps its defaults for those and learns them while driving."""
-        ve = self.vehicle
+        figures of ``[vehicle]`` (mass, aero, wheel, motor, array, pack) and the pack as
+        built (cells in series, rated Ah, which cell). Never the ``[plant]`` circuit and
+        loss values, nor this surface's rolling coefficient, the auxiliary load or the
+        initial SOC: the twin learns those while driving (the SOC from the pack's OCV)."""
+        from firmware_mocks.plant_battery import PackDesign
+
+        ve, pl = self.vehicle, self.plant
+        pack = PackDesign.sized(ve.battery_kwh, pl.pack_series_cells, pl.cell_r0_ohm,
+                                pl.cell_r1_ohm, pl.cell_tau_s, pl.charge_efficiency)
         return {"mass_kg": ve.mass_kg, "cd": ve.cd, "frontal_area_m2": ve.frontal_area_m2,
                 "wheel_radius_m": ve.wheel_radius_m,
                 "motor_max_torque_nm": ve.motor_max_torque_nm,
-                "pv_area_m2": ve.pv_area_m2, "battery_kwh": ve.battery_kwh}
+                "pv_area_m2": ve.pv_area_m2, "battery_kwh": ve.battery_kwh,
+                "battery_series_cells": pack.series, "battery_capacity_ah": pack.capacity_ah,
+                "battery_cell": "ncr18650pf"}
 
 
 _SECTION_TYPES: dict[str, type] = {

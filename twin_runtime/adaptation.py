@@ -118,6 +118,7 @@ class AdaptationConfig:
     road_load_p0: float = 60.0**2
     torque_loss_bounds: tuple[float, float] = (0.0, 1.0)
     torque_loss_p0: float = 0.15**2
+    torque_loss_at_start: bool = False
     cornering_factor_bounds: tuple[float, float] = (0.2, 3.0)
     cornering_p0: float = 0.5**2
     lux_bounds: tuple[float, float] = (50.0, 250.0)
@@ -146,7 +147,7 @@ class RoadLoadLearner:
     Gated on speed, moderate |a| and grade, and positive drive power (no braking).
     """
 
-    __slots__ = ("cfg", "p0", "rls", "secondary_after")
+    __slots__ = ("cfg", "p0", "prior", "prior_sigma", "rls", "secondary_after")
 
     def __init__(self, f0_n: float, cfg: AdaptationConfig, torque_loss_w_nm2: float = 0.0,
                  cornering_factor: float = 1.0, secondary_after: int = 60) -> None:
@@ -157,10 +158,13 @@ class RoadLoadLearner:
         self.p0 = np.array([cfg.road_load_p0, cfg.torque_loss_p0, cfg.cornering_p0, 0.25, 0.25])
         theta0 = [min(hi, max(lo, f0_n)), min(k_hi, max(k_lo, torque_loss_w_nm2)),
                   min(c_hi, max(c_lo, cornering_factor)), 0.0, 0.0]
-        p_start = np.diag([cfg.road_load_p0, 0.0, 0.0, 0.0, 0.0])
+        p_start = np.diag([cfg.road_load_p0, cfg.torque_loss_p0 if cfg.torque_loss_at_start
+                           else 0.0, 0.0, 0.0, 0.0])
         self.rls = Rls(theta0, p_start, cfg.forgetting, self.p0, [lo, k_lo, c_lo, -1.0, -1.0],
                        [hi, k_hi, c_hi, 1.0, 1.0], clip_sigma=3.0, resid_var0=200.0**2)
         self.secondary_after = secondary_after
+        self.prior = np.array(theta0, float)
+        self.prior_sigma = np.array([np.inf, 0.1, 0.5, 0.5, 0.5])
 
     @property
     def value_n(self) -> float:
@@ -190,21 +194,55 @@ class RoadLoadLearner:
     def gate(self, speed_m_s: float, accel_m_s2: float, grade_rad: float,
              drive_power_w: float) -> bool:
         """True when this instant carries information about the road load."""
+        return self.gate_reason(speed_m_s, accel_m_s2, grade_rad, drive_power_w) is None
+
+    def gate_reason(self, speed_m_s: float, accel_m_s2: float, grade_rad: float,
+                    drive_power_w: float) -> str | None:
+        """Why this instant is skipped (``slow``, ``accelerating``, ``grade``, ``braking``),
+        or None when it carries information about the road load."""
         c = self.cfg
-        return (speed_m_s > c.min_speed_m_s and abs(accel_m_s2) < c.max_abs_accel_m_s2
-                and abs(grade_rad) < c.max_abs_grade_rad and drive_power_w > 0.0)
+        if speed_m_s <= c.min_speed_m_s:
+            return "slow"
+        if abs(accel_m_s2) >= c.max_abs_accel_m_s2:
+            return "accelerating"
+        if abs(grade_rad) >= c.max_abs_grade_rad:
+            return "grade"
+        if drive_power_w <= 0.0:
+            return "braking"
+        return None
 
     def update(self, p_measured_w: float, p_known_w: float, v_over_eta: float,
                torque_nm: float, corner_n: float, wind_cos_n: float = 0.0,
                wind_sin_n: float = 0.0) -> float:
         """Feed one interval (``wind_*_n`` = ρC_dA·v·w·cos/sin ψ); returns the residual (W)."""
         if self.rls.updates == self.secondary_after:  # release the structure terms
-            for j in range(1, 5):
-                self.rls.p[j, j] = self.p0[j]
+            # and re-open F₀: what it learnt alone (start-up, the first bends) holds the
+            # loss error the structure terms now explain; a collapsed variance would keep
+            # that error in F₀ for many minutes and push k below its bound
+            self.rls.p = np.diag(self.p0)
         t2 = torque_nm * torque_nm if torque_nm > 0 else 0.0
-        return self.rls.update([v_over_eta, t2, corner_n * v_over_eta,
-                                wind_cos_n * v_over_eta, wind_sin_n * v_over_eta],
-                               p_measured_w - p_known_w)
+        resid = self.rls.update([v_over_eta, t2, corner_n * v_over_eta,
+                                 wind_cos_n * v_over_eta, wind_sin_n * v_over_eta],
+                                p_measured_w - p_known_w)
+        if self.rls.updates > self.secondary_after:
+            self._pull_to_prior()
+        return resid
+
+    def _pull_to_prior(self) -> None:
+        """A weak pseudo-observation of each structure term at its prior (openpilot's
+        bounded learner, C.10): a term the data barely see (cornering at low speed, a
+        wind the lap does not reveal) stays near its prior instead of wandering to a
+        bound, where the clipped value and the estimator's own disagree and bias the
+        prediction; a term the data see is not held back."""
+        rls = self.rls
+        scale = max(float(np.sqrt(rls.resid_var)), 1.0)  # W: the residual's σ
+        for j in range(1, 5):
+            r = (self.prior_sigma[j] / scale) ** 2
+            pj = rls.p[:, j].copy()
+            gain = pj / (r + pj[j])
+            rls.raw = rls.raw + gain * (self.prior[j] - rls.raw[j])
+            rls.p = rls.p - np.outer(gain, pj)
+        rls.theta = np.clip(rls.raw, rls.lo, rls.hi)
 
 
 class LuxFactorLearner:
@@ -235,8 +273,17 @@ class LuxFactorLearner:
 
     def gate(self, lux: float, pv_power_w: float) -> bool:
         """Unclipped, bright enough to be unshaded, and the array really producing."""
-        return (not self.clipped(lux) and lux > self.cfg.lux_min
-                and pv_power_w > self.cfg.pv_min_power_w)
+        return self.gate_reason(lux, pv_power_w) is None
+
+    def gate_reason(self, lux: float, pv_power_w: float) -> str | None:
+        """Why a reading is skipped (``clipped``, ``dark``, ``pv_low``), or None."""
+        if self.clipped(lux):
+            return "clipped"
+        if lux <= self.cfg.lux_min:
+            return "dark"
+        if pv_power_w <= self.cfg.pv_min_power_w:
+            return "pv_low"
+        return None
 
     def update(self, lux: float, slope_w_per_w_m2: float, pv_power_w: float) -> float:
         """Feed one (lux, dP/dG, P_measured) triple; returns the prior residual (W)."""
@@ -269,6 +316,15 @@ class ResistanceLearner:
     def offset_v(self) -> float:
         """Current OCV offset E₀."""
         return float(self.rls.theta[0])
+
+    def gate_reason(self, current_a: float) -> str | None:
+        """Why R would not learn from this sample (``first_sample``, ``current_step_small``:
+        only the offset tracks then), or None when the current step makes R observable."""
+        if self._last_i is None:
+            return "first_sample"
+        if abs(current_a - self._last_i) < self.cfg.min_current_step_a:
+            return "current_step_small"
+        return None
 
     def update(self, e_model_v: float, current_a: float, v_measured: float) -> float | None:
         """Feed one sample; returns the prior residual (V) or None when gated out."""

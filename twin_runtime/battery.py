@@ -17,6 +17,23 @@ import numpy as np
 CELL_OCV_V: tuple[float, ...] = (3.00, 3.45, 3.55, 3.62, 3.68, 3.74, 3.82, 3.90, 3.98, 4.07,
                                  4.18)
 CELL_NOMINAL_V = 3.6
+# Panasonic NCR18650PF (2.9 Ah): the mean of the C/20 discharge and charge curves of
+# Kollmeyer (2018), "Panasonic 18650PF Li-ion Battery Data", Mendeley Data,
+# doi:10.17632/wykht8y7tg.1 (CC BY 4.0), at SOC 0, 0.05, ... 1 — the cell's public data
+# sheet curve, which a team that built its pack of these cells would use.
+NCR18650PF_OCV_V: tuple[float, ...] = (
+    2.7131, 3.3138, 3.3708, 3.4398, 3.5003, 3.5443, 3.5774, 3.6070, 3.6383, 3.6743,
+    3.7232, 3.7730, 3.8262, 3.8724, 3.9195, 3.9710, 4.0232, 4.0783, 4.1269, 4.1472,
+    4.1852)
+#: Cell OCV curves by name (``[twin.car] battery_cell``): (SOC grid, volts per cell).
+CELL_OCV_TABLES: dict[str, tuple[tuple[float, ...], tuple[float, ...]]] = {
+    "generic": (tuple(k / 10 for k in range(11)), CELL_OCV_V),
+    "ncr18650pf": (tuple(k / 20 for k in range(21)), NCR18650PF_OCV_V),
+}
+#: Ohmic resistance of one such cell at 25 °C, Ω (the order of an 18650 data sheet's
+#: AC impedance): the prior of the pack's R0 before the resistance learner has seen steps.
+CELL_R0_PRIOR_OHM = 0.035
+CELL_CAPACITY_PRIOR_AH = 2.9
 
 
 def capacity_ah(energy_kwh: float, nominal_voltage_v: float) -> float:
@@ -70,6 +87,33 @@ class EcmParams:
         scale = nominal_voltage_v / CELL_NOMINAL_V
         return cls(capacity_ah=capacity_ah(energy_kwh, nominal_voltage_v),
                    ocv_v=tuple(v * scale for v in CELL_OCV_V), **kw)
+
+    @classmethod
+    def for_cells(cls, series: int, capacity_ah_: float, cell: str = "generic"
+                  ) -> EcmParams:
+        """The pack as built: ``series`` cells of the named OCV curve, ``capacity_ah_``
+        rated; R0 and R1 priors from one cell's typical values scaled by series/parallel."""
+        soc, volts = CELL_OCV_TABLES[cell]
+        parallel = max(capacity_ah_ / CELL_CAPACITY_PRIOR_AH, 1e-3)
+        r0 = CELL_R0_PRIOR_OHM * series / parallel
+        return cls(capacity_ah=capacity_ah_, ocv_soc=soc, ocv_v=tuple(v * series for v in volts),
+                   r0_ohm=r0, r1_ohm=0.5 * r0, tau1_s=60.0)
+
+    def ocv_slope(self, soc: float) -> float:
+        """dE/dSOC (V per unit SOC) on the table segment holding ``soc``."""
+        xs, ys = self.ocv_soc, self.ocv_v
+        i = min(max(bisect_right(xs, soc) - 1, 0), len(xs) - 2)
+        return (ys[i + 1] - ys[i]) / (xs[i + 1] - xs[i])
+
+    def soc_of_ocv(self, ocv_v: float) -> float:
+        """OCV⁻¹: the SOC whose open-circuit voltage is ``ocv_v`` (clamped to the table)."""
+        xs, ys = self.ocv_soc, self.ocv_v
+        if ocv_v <= ys[0]:
+            return xs[0]
+        if ocv_v >= ys[-1]:
+            return xs[-1]
+        i = min(max(bisect_right(ys, ocv_v) - 1, 0), len(ys) - 2)
+        return xs[i] + (ocv_v - ys[i]) / (ys[i + 1] - ys[i]) * (xs[i + 1] - xs[i])
 
     def ocv(self, soc: float) -> float:
         """E(SOC) by linear interpolation (clamped)."""

@@ -8,9 +8,11 @@ from collections.abc import Mapping
 from dataclasses import dataclass, fields
 
 from twin_runtime.adaptation import AdaptationConfig
+from twin_runtime.battery import CELL_OCV_TABLES, EcmParams, capacity_ah
 from twin_runtime.load import RoadLoadParams
 
 CLIPPED_POLICIES = ("pv", "hold")
+_OPTIONAL_INTS = ("battery_series_cells",)
 
 
 @dataclass(frozen=True, slots=True)
@@ -21,6 +23,14 @@ class TwinConfig:
     the paper's athletics track). ``clipped_irradiance`` says what the twin does while the
     lux sensor is saturated: ``"pv"`` infers irradiance from the last measured array power
     (the array as its own sensor), ``"hold"`` holds the last calibrated estimate.
+    ``battery_series_cells`` and ``battery_capacity_ah`` are the pack as built (cells in
+    series, rated Ah) and ``battery_cell`` its cell's OCV curve (``battery.CELL_OCV_TABLES``);
+    without them the pack is guessed from ``battery_kwh`` at ``battery_nominal_v``.
+    ``learner_stale_s``: a learner that accepted nothing for this long while driving is a
+    warning in /twin/params. The road-load learner skips a full-torque ramp: a measured
+    torque above ``road_load_torque_gate`` × rated while accelerating faster than
+    ``ramp_accel_m_s2``; ``torque_loss_at_start`` lets k learn from the first interval
+    instead of after the first 60 (an experiment; off).
     """
 
     mass_kg: float = 600.0
@@ -42,6 +52,9 @@ class TwinConfig:
     clipped_irradiance: str = "pv"
     battery_kwh: float = 20.0
     battery_nominal_v: float = 96.0
+    battery_series_cells: int | None = None
+    battery_capacity_ah: float | None = None
+    battery_cell: str = "generic"
     initial_soc: float | None = None
     aux_power_w: float = 60.0
     step_s: float = 1.0
@@ -52,7 +65,12 @@ class TwinConfig:
     adapt_lux: bool = True
     adapt_resistance: bool = True
     adapt_aux: bool = True
+    soc_ocv_correction: bool = True
+    road_load_torque_gate: float = 0.9
+    ramp_accel_m_s2: float = 0.1
+    torque_loss_at_start: bool = False
     forgetting: float = 0.998
+    learner_stale_s: float = 300.0
 
     def __post_init__(self) -> None:
         positive = ("mass_kg", "cd", "frontal_area_m2", "wheel_radius_m", "motor_max_torque_nm",
@@ -71,6 +89,15 @@ class TwinConfig:
             bad.append("pv_strings")
         if self.clipped_irradiance not in CLIPPED_POLICIES:
             bad.append("clipped_irradiance")
+        if self.battery_series_cells is not None and not 1 <= self.battery_series_cells <= 400:
+            bad.append("battery_series_cells")
+        if self.battery_capacity_ah is not None and not (
+                self.battery_capacity_ah > 0 and math.isfinite(self.battery_capacity_ah)):
+            bad.append("battery_capacity_ah")
+        if self.battery_cell not in CELL_OCV_TABLES:
+            bad.append("battery_cell")
+        if not self.learner_stale_s > 0:
+            bad.append("learner_stale_s")
         if bad:
             raise ValueError(f"twin config: bad value for {', '.join(bad)}")
 
@@ -86,7 +113,11 @@ class TwinConfig:
         wrong: list[str] = []
         for k, v in m.items():
             default = known[k].default
-            if isinstance(default, bool):
+            if k in _OPTIONAL_INTS:
+                ok = v is None or (isinstance(v, int | float) and not isinstance(v, bool)
+                                   and float(v).is_integer())
+                v = int(v) if ok and isinstance(v, int | float) else v
+            elif isinstance(default, bool):
                 ok = isinstance(v, bool)
             elif isinstance(default, int):
                 ok = isinstance(v, int) and not isinstance(v, bool)
@@ -112,6 +143,22 @@ class TwinConfig:
         """C_d·A_f."""
         return self.cd * self.frontal_area_m2
 
+    @property
+    def pack_nominal_v(self) -> float:
+        """The pack's nominal voltage: 3.6 V per series cell when the build is known."""
+        if self.battery_series_cells is not None:
+            return self.battery_series_cells * 3.6
+        return self.battery_nominal_v
+
+    def pack_ecm(self) -> EcmParams:
+        """The pack's circuit from the car file: the build (cells, Ah, cell curve) when
+        given, else ``battery_kwh`` at ``battery_nominal_v`` on the generic curve."""
+        cap = self.battery_capacity_ah or capacity_ah(self.battery_kwh, self.pack_nominal_v)
+        if self.battery_series_cells is not None:
+            return EcmParams.for_cells(self.battery_series_cells, cap, self.battery_cell)
+        return dataclasses.replace(EcmParams.for_pack(self.battery_kwh,
+                                                      self.battery_nominal_v), capacity_ah=cap)
+
     def road_load_params(self) -> RoadLoadParams:
         """The load model's parameters."""
         return RoadLoadParams(mass_kg=self.mass_kg, cda_m2=self.cda_m2, crr=self.crr,
@@ -122,4 +169,5 @@ class TwinConfig:
         """The learners' settings."""
         return AdaptationConfig(road_load=self.adapt_road_load, lux_factor=self.adapt_lux,
                                 battery_resistance=self.adapt_resistance,
-                                forgetting=self.forgetting, lux_clip=self.lux_clip)
+                                forgetting=self.forgetting, lux_clip=self.lux_clip,
+                                torque_loss_at_start=self.torque_loss_at_start)

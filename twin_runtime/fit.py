@@ -181,7 +181,7 @@ def fit_model(records: Iterable[tuple[str, int, dict]], base: TwinModel | None =
     records = list(records)
     base = base or default_model()
     cfg = config or TwinConfig()
-    base_ecm = base.ecm or EcmParams.for_pack(cfg.battery_kwh, cfg.battery_nominal_v)
+    base_ecm = base.ecm or cfg.pack_ecm()
     series, info = battery_series(records, base_ecm)
     # rescale the generic table when the log's voltage says the pack is elsewhere
     v_med = float(np.median(series.voltage_v))

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from twin_runtime.battery import BatteryState, EcmParams, current_for_power, ecm_step
+from twin_runtime.battery import BatteryState, current_for_power, ecm_step
 from twin_runtime.config import TwinConfig
 from twin_runtime.driver_model import PiDriver, PiGains, ramp_target
 from twin_runtime.energy import Integrator
@@ -102,7 +102,7 @@ def simulate(conditions: ForwardConditions, config: TwinConfig | None = None,
     motor = Motor(efficiency_map=model.motor_map or default_map(
         max_torque_nm=cfg.motor_max_torque_nm), max_torque_nm=cfg.motor_max_torque_nm,
         regen=cfg.regen)
-    ecm = model.ecm or EcmParams.for_pack(cfg.battery_kwh, cfg.battery_nominal_v)
+    ecm = model.ecm or cfg.pack_ecm()
     array = ArrayParams.from_area(cfg.pv_area_m2, m_parallel=cfg.pv_strings)
     m = cfg.mass_kg
     f0 = model.road_load_seed_n if model.road_load_seed_n is not None else cfg.crr * m * G_M_S2

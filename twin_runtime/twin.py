@@ -33,6 +33,7 @@ from twin_runtime.load import G_M_S2, aero_force_n, aero_force_oval_n, cornering
 from twin_runtime.model import TwinModel, default_model
 from twin_runtime.motor import Motor, default_map
 from twin_runtime.pv import C_TO_K, ArrayParams, cell_temperature, mpp
+from twin_runtime.soc import SocEstimator
 from twin_runtime.svr import VoltageModel
 
 __all__ = ["Twin", "TwinConfig", "TwinModel"]
@@ -41,6 +42,51 @@ log = logging.getLogger(__name__)
 
 Record = tuple[str, int, dict]
 _MAX_CATCH_UP_STEPS = 60
+LEARNERS = ("road_load", "lux", "battery_r", "aux")
+
+
+class _Gatekeeper:
+    """Per-learner acceptance counts, rejection reasons, and how long each has gone
+    without an accepted interval while the car was driving (a stale learner warns)."""
+
+    __slots__ = ("accepted", "driving_since", "rejected", "stale_s", "warned")
+
+    def __init__(self, stale_s: float) -> None:
+        self.stale_s = stale_s
+        self.accepted = dict.fromkeys(LEARNERS, 0)
+        self.rejected: dict[str, dict[str, int]] = {k: {} for k in LEARNERS}
+        self.driving_since = dict.fromkeys(LEARNERS, 0.0)  # driving seconds since accepted
+        self.warned: set[str] = set()
+
+    def note(self, learner: str, reason: str | None) -> None:
+        """One interval: accepted (``reason`` None) or rejected for ``reason``."""
+        if reason is None:
+            self.accepted[learner] += 1
+            self.driving_since[learner] = 0.0
+            self.warned.discard(learner)
+        else:
+            r = self.rejected[learner]
+            r[reason] = r.get(reason, 0) + 1
+
+    def drove(self, dt_s: float) -> None:
+        """The car drove for ``dt_s``: every learner's stale clock runs."""
+        for k in LEARNERS:
+            self.driving_since[k] += dt_s
+
+    def warnings(self) -> list[str]:
+        """One line per learner that accepted nothing for ``stale_s`` of driving."""
+        out = []
+        for k in LEARNERS:
+            idle = self.driving_since[k]
+            if idle >= self.stale_s:
+                r = self.rejected[k]
+                why = max(r, key=r.__getitem__) if r else "no intervals"
+                out.append(f"{k}: no update for {idle / 60:.1f} min of driving "
+                           f"(most rejected: {why})")
+                if k not in self.warned:
+                    self.warned.add(k)
+                    log.warning("twin learner %s", out[-1])
+        return out
 
 
 class _Acc:
@@ -100,6 +146,9 @@ class Twin:
         k0 = self.model.lux_per_w_m2_seed or cfg.lux_per_w_m2
         self._lux = LuxFactorLearner(k0, acfg)
         self._res = ResistanceLearner(self._ecm.r0_ohm, acfg)
+        self._soc: SocEstimator | None = None
+        self._pv_i_last: float | None = None
+        self._gates = _Gatekeeper(cfg.learner_stale_s)
         self._aux = ScalarRls(cfg.aux_power_w, 50.0**2, 0.99, 200.0**2, 0.0, 2000.0)
         self.energy_account = EnergyAccount(cfg.warmup_s)
         # inputs over the open interval
@@ -161,14 +210,15 @@ class Twin:
         self._motor = Motor(efficiency_map=model.motor_map or default_map(
             max_torque_nm=cfg.motor_max_torque_nm), max_torque_nm=cfg.motor_max_torque_nm,
             regen=cfg.regen)
-        self._ecm: EcmParams = model.ecm or EcmParams.for_pack(cfg.battery_kwh,
-                                                              cfg.battery_nominal_v)
+        self._ecm: EcmParams = model.ecm or cfg.pack_ecm()
         vm: VoltageModel | None = model.voltage_model
         self._vmodel = vm if vm is not None and vm.variant == "residual" else None
 
     def swap_model(self, model: TwinModel) -> None:
         """Hot-swap the fitted parts; SOC, RC state, learners and energy integrals are kept."""
         self._apply_model(model)
+        if self._soc is not None:
+            self._soc.ecm = self._ecm
         self.model = model
         log.info("twin model swapped to %s", model.model_id)
 
@@ -205,19 +255,33 @@ class Twin:
             self._bus_i_max = i
         if p is None:
             p = v * i
+        soc = self._soc
+        if soc is None and v is not None:
+            soc = self._make_soc(v)
+        # the battery current is bus − array: wait for the array's first record (it may
+        # come just after the bus's of the same instant), or 1 s if the car has none
+        pv_known = self._pv_i_last is not None or self._t_rec_s >= 1.0
+        if soc is not None and soc.start is None and v is not None and i is not None \
+                and pv_known:
+            speed = self._speed_gps.last if self._speed_gps.last is not None else (
+                self._speed_motor.last or 0.0)
+            soc.sample(self._t_rec_s, v, i - (self._pv_i_last or 0.0), speed)
         self._bus_p.add(p)
         if v is not None:
             self._bus_v.add(v)
-        self.energy_account.measured_consumed.add(self._t_rec_s, p)
+        self.energy_account.add_consumed(self._t_rec_s, p)
 
     def _on_pv(self, d: dict) -> None:
+        i = d.get("current_a")
+        if i is not None:
+            self._pv_i_last = float(i)
         p = d.get("power_w")
         if p is None:
             v = self._bus_v.last
             p = d["current_a"] * v if v is not None else None
         if p is not None:
             self._pv_p.add(p)
-            self.energy_account.measured_solar.add(self._t_rec_s, p)
+            self.energy_account.add_solar(self._t_rec_s, p)
 
     def _on_light(self, d: dict) -> None:
         self._lux_in.add(float(d["lux"]))
@@ -350,7 +414,9 @@ class Twin:
 
         # battery: ECM driven by the twin's own predicted power balance
         if self._battery is None:
-            self._battery = BatteryState(self._initial_soc(bus_v))
+            est = self._soc if self._soc is not None else self._make_soc(bus_v)
+            est.provisional()
+            self._battery = BatteryState(est.soc)
             self._lp = [0.0, 0.0, 0.0]
         st = self._battery
         p_batt = p_bus_twin - p_pv_twin
@@ -367,53 +433,72 @@ class Twin:
         # --- energy
         acct = self.energy_account
         # Only where the measurement exists: a stretch the bus or array sensor did not
-        # cover (a DAQ restart, an unplugged board) is left out of both sides.
-        for twin_side, measured, power in ((acct.twin_consumed, acct.measured_consumed,
-                                            p_bus_twin),
-                                           (acct.twin_solar, acct.measured_solar, p_pv_twin)):
-            if measured.covers(t_s):
-                twin_side.add(t_s, power)
-            else:
-                twin_side.skip(t_s, power)
+        # cover (a DAQ restart, an unplugged board) is left out of both sides, whenever
+        # its records arrive (energy.CoveredPower)
+        acct.add_twin(t_s - dt, t_s, p_bus_twin, p_pv_twin)
         acct.tick(t_s)
 
         # --- learning on this interval's measurements
+        gates = self._gates
+        if v > cfg.adaptation().min_speed_m_s:
+            gates.drove(dt)
         bus_clipped = self._bus_i_max >= cfg.bus_current_max_a * 0.99
         self._bus_i_max = 0.0
         if bus_clipped:  # the current sensor saturated: its power is a lower bound only
             bus_p = None
             self._bus_clipped_steps += 1
         self._steps += 1
-        if cfg.adapt_aux and bus_p is not None:
-            if motor_p is not None:
+        if cfg.adapt_aux:
+            if bus_p is None:
+                gates.note("aux", "bus_current_clipped" if bus_clipped else "no_bus_power")
+            elif motor_p is not None:
                 self._aux.update(1.0, bus_p - motor_p)
+                gates.note("aux", None)
             elif v < 0.3 and abs(accel) < 0.1:
                 self._aux.update(1.0, bus_p)
+                gates.note("aux", None)
+            else:
+                gates.note("aux", "moving_without_motor_power")
         drive_meas = motor_p if motor_p is not None else (
             bus_p - aux if bus_p is not None else None)
-        # near the torque limit (a full-throttle ramp) the car is in a regime the cruise
-        # parameters do not describe: no learning there
-        saturated = drive_meas is not None and omega > 0.0 and (
-            torque > 0.9 * cfg.motor_max_torque_nm
-            or drive_meas * motor.efficiency(torque, omega) / omega
-            > 0.9 * cfg.motor_max_torque_nm)
-        if cfg.adapt_road_load and drive_meas is not None and not saturated and self._road.gate(
-                v, accel, grade, drive_meas):
-            v_over_eta = v / motor.efficiency(torque, omega)
-            self._road.update(drive_meas, f_known * v_over_eta, v_over_eta, torque, f_corner,
-                              w_cos, w_sin)
-        if cfg.adapt_lux and lux is not None and pv_p is not None and slope > 0 and \
-                self._lux.gate(lux, pv_p):
-            self._lux.update(lux, slope, pv_p)
+        if cfg.adapt_road_load:
+            reason = self._road_gate(drive_meas, v, accel, grade, torque, omega, motor,
+                                     bus_clipped)
+            gates.note("road_load", reason)
+            if reason is None:
+                assert drive_meas is not None
+                v_over_eta = v / motor.efficiency(torque, omega)
+                self._road.update(drive_meas, f_known * v_over_eta, v_over_eta, torque,
+                                  f_corner, w_cos, w_sin)
+        if cfg.adapt_lux:
+            reason = self._lux_gate(lux, pv_p, slope)
+            gates.note("lux", reason)
+            if reason is None:
+                assert lux is not None and pv_p is not None
+                self._lux.update(lux, slope, pv_p)
         self._pv_meas_prev = pv_p
-        # battery measured side: SOC by Coulomb counting the measured current when known
+        # battery measured side: SOC by Coulomb counting the measured current when known,
+        # corrected towards the OCV the voltage shows
         i_meas = None
         if bus_p is not None and bus_v is not None and bus_v > 1.0:
             i_meas = (bus_p - (pv_p or 0.0)) / bus_v
             if cfg.adapt_resistance:
+                gates.note("battery_r", self._res.gate_reason(i_meas))
                 self._res.update(self._ecm.ocv(st.soc) - st.u1_v, i_meas, bus_v)
+        elif cfg.adapt_resistance:
+            gates.note("battery_r", "bus_current_clipped" if bus_clipped else "no_bus_power")
         i_step = i_meas if i_meas is not None else i_batt
-        self._battery = ecm_step(self._ecm, st, i_step, dt)
+        nxt = ecm_step(self._ecm, st, i_step, dt)
+        soc_est = self._soc
+        assert soc_est is not None
+        soc_est.count(i_step, dt)
+        if soc_est.ready(t_s):
+            start = soc_est.finish_start()
+            log.info("twin: initial SOC %.3f ± %.3f (%s: %s)", start.soc, start.sigma,
+                     start.source, start.detail)
+        if i_meas is not None and bus_v is not None and cfg.soc_ocv_correction:
+            soc_est.correct(bus_v, i_meas, st.u1_v, r0)
+        self._battery = BatteryState(min(1.0, max(0.0, soc_est.soc)), nxt.u1_v)
         if self._vmodel is not None:
             taus = self._vmodel.lowpass_taus_s
             for k in range(3):
@@ -429,6 +514,34 @@ class Twin:
             self._next_params_ns = t_ns + int(cfg.params_period_s * 1e9)
             out.append(("/twin/params", t_ns, self.params()))
         return out
+
+    def _road_gate(self, drive_w: float | None, v: float, accel: float, grade: float,
+                   torque: float, omega: float, motor: Motor, bus_clipped: bool
+                   ) -> str | None:
+        """Why the road-load learner skips this interval (None: it learns from it)."""
+        if drive_w is None:
+            return "bus_current_clipped" if bus_clipped else "no_drive_power"
+        cfg = self.config
+        # near the torque limit (a full-throttle ramp) the car is in a regime the cruise
+        # parameters do not describe: no learning there
+        # At full throttle while accelerating (a start ramp) the loss model's error at
+        # peak torque would be read as road load (÷ v: huge at low speed): skip. At cruise
+        # near the rated torque the car is in its normal regime and the learners need it.
+        # The measured side only: a gate on the *predicted* torque locks a learner that
+        # once over-estimated out of ever correcting itself.
+        lim = cfg.road_load_torque_gate * cfg.motor_max_torque_nm
+        if omega > 0.0 and accel > cfg.ramp_accel_m_s2 and (
+                drive_w * motor.efficiency(torque, omega) / omega > lim):
+            return "torque_limit_ramp"
+        return self._road.gate_reason(v, accel, grade, drive_w)
+
+    def _lux_gate(self, lux: float | None, pv_w: float | None, slope: float) -> str | None:
+        """Why the lux-factor learner skips this interval (None: it learns from it)."""
+        if lux is None:
+            return "no_lux"
+        if pv_w is None or slope <= 0:
+            return "no_pv_power"
+        return self._lux.gate_reason(lux, pv_w)
 
     def _irradiance(self, lux: float | None, t_cell_k: float) -> float | None:
         """Irradiance for this interval from lux (calibrated K), or while clipped by policy."""
@@ -463,6 +576,16 @@ class Twin:
                 break
             g *= p_w / p
         return g
+
+    def _make_soc(self, bus_v: float | None) -> SocEstimator:
+        """The SOC estimator, made at the first bus voltage (the guessed pack re-scaled
+        first when that voltage shows the guess wrong)."""
+        soc = self._initial_soc(bus_v)
+        est = SocEstimator(self._ecm, initial_soc=self.config.initial_soc,
+                           series_cells=self.config.battery_series_cells)
+        est.soc = soc
+        self._soc = est
+        return est
 
     def _initial_soc(self, bus_v: float | None) -> float:
         """SOC at the first step: configured, else OCV⁻¹ of the first bus voltage.
@@ -504,6 +627,8 @@ class Twin:
         cfg = self.config
         f0 = self._road.value_n
         warm = self.energy_account.after_warmup() or {}
+        soc = self._soc
+        start = soc.start if soc is not None else None
         return {
             "model_id": self.model.model_id,
             "road_load_n": f0,
@@ -530,6 +655,19 @@ class Twin:
             # seconds the bus / array sensors left uncovered (left out of both sides)
             "bus_unmeasured_s": self.energy_account.measured_consumed.gap_s,
             "pv_unmeasured_s": self.energy_account.measured_solar.gap_s,
+            # measured seconds no twin step predicted (records older than its horizon)
+            "twin_unmatched_s": self.energy_account.twin_consumed.unmatched_s,
+            "soc": self._battery.soc if self._battery is not None else None,
+            "soc_sigma": soc.sigma if soc is not None else None,
+            "soc_initial": start.soc if start is not None else None,
+            "soc_initial_source": start.source if start is not None else None,
+            "soc_initial_detail": start.detail if start is not None else None,
+            "soc_corrections": soc.corrections if soc is not None else 0,
+            "battery_capacity_ah": self._ecm.capacity_ah,
+            # per learner: intervals accepted, and why the others were rejected
+            "learner_accepted": dict(self._gates.accepted),
+            "learner_rejected": {k: dict(v) for k, v in self._gates.rejected.items()},
+            "learner_warnings": self._gates.warnings(),
             "consumed_error_after_warmup_pct": warm.get("consumed_error_pct"),
             "solar_error_after_warmup_pct": warm.get("solar_error_pct"),
         }

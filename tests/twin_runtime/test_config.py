@@ -31,3 +31,15 @@ def test_from_mapping_names_unknown_and_mistyped_keys() -> None:
         TwinConfig.from_mapping({"mass_kg": -1})
     with pytest.raises(ValueError, match="clipped_irradiance"):
         TwinConfig.from_mapping({"clipped_irradiance": "guess"})
+
+
+def test_the_pack_as_built_from_a_car_file() -> None:
+    c = TwinConfig.from_mapping({"battery_series_cells": 30, "battery_capacity_ah": 29,
+                                 "battery_cell": "ncr18650pf"})
+    assert c.battery_series_cells == 30 and isinstance(c.battery_series_cells, int)
+    assert c.battery_capacity_ah == 29.0 and c.pack_nominal_v == pytest.approx(108.0)
+    assert TwinConfig().pack_nominal_v == 96.0  # unknown build: the configured guess
+    for bad in ({"battery_series_cells": 30.5}, {"battery_cell": "lfp-unknown"},
+                {"battery_capacity_ah": -1.0}, {"battery_series_cells": 0}):
+        with pytest.raises(ValueError, match="battery_"):
+            TwinConfig.from_mapping(bad)

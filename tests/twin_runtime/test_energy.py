@@ -24,15 +24,7 @@ def test_out_of_order_samples_ignored_and_gaps_left_out() -> None:
     it.add(22.0, 300.0)
     assert it.energy_j == pytest.approx(100 + 300)
     assert it.gap_s == pytest.approx(20.0)
-    assert it.covers(26.9) and not it.covers(27.1)
-
-
-def test_skip_moves_on_without_integrating() -> None:
-    it = Integrator(max_gap_s=float("inf"))
-    it.add(0.0, 100.0)
-    it.skip(10.0, 5000.0)
-    it.add(11.0, 5000.0)
-    assert it.energy_j == pytest.approx(5000.0) and it.gap_s == pytest.approx(10.0)
+    assert it.add(23.0, 300.0) == (22.0, 23.0) and it.add(22.5, 1.0) is None
 
 
 def test_the_twin_leaves_out_what_the_measurement_did_not_cover() -> None:
@@ -40,14 +32,33 @@ def test_the_twin_leaves_out_what_the_measurement_did_not_cover() -> None:
     for k in range(0, 101):
         t = float(k)
         if not 30 <= t <= 60:  # the bus sensor's records stop for 31 s
-            acct.measured_consumed.add(t, 2000.0)
-        side = acct.twin_consumed
-        (side.add if acct.measured_consumed.covers(t) else side.skip)(t, 2000.0)
+            acct.add_consumed(t, 2000.0)
+        if k:
+            acct.add_twin(t - 1.0, t, 2000.0, 0.0)
     measured, twin = acct.measured_consumed.energy_j, acct.twin_consumed.energy_j
     assert measured == pytest.approx(2000.0 * 68)  # 0..29 and 61..100
-    # Until the bus sensor's silence exceeds five sample intervals (5 s at 1 Hz) the twin
-    # cannot know it is a gap, and its own step closes one second late: 6 s at most.
-    assert measured < twin <= measured + 2000.0 * 6
+    assert twin == pytest.approx(measured)
+
+
+@pytest.mark.parametrize("lag_s", [0.0, 0.5, 3.0, 40.0])
+def test_late_records_are_matched_whichever_comes_first(lag_s: float) -> None:
+    """A starved DAQ delivers its blocks seconds after the twin stepped over their time:
+    the twin's side still covers what the measurement covers, no more, no less."""
+    acct = EnergyAccount(warmup_s=0.0)
+    bus = [(k / 10, 1500.0 + 5.0 * (k % 7)) for k in range(0, 2001) if not 600 <= k < 900]
+    steps = [(float(k - 1), float(k), 1500.0 + 15.0) for k in range(1, 201)]
+    events = sorted([(t + lag_s, 0, t, p) for t, p in bus] + [(t1, 1, t1, p) for _, t1, p
+                                                              in steps])
+    for _, kind, t, p in events:
+        if kind == 0:
+            acct.add_consumed(t, p)
+        else:
+            acct.add_twin(t - 1.0, t, p, 0.0)
+    m = acct.measured_consumed
+    assert m.gap_s == pytest.approx(30.1)
+    covered_s = 200.0 - m.gap_s
+    assert acct.twin_consumed.energy_j == pytest.approx(1515.0 * covered_s, rel=1e-9)
+    assert acct.twin_consumed.unmatched_s == pytest.approx(0.0, abs=1e-9)
 
 
 def test_the_gap_threshold_follows_the_sample_rate() -> None:
@@ -75,10 +86,10 @@ def test_account_fields_and_warmup() -> None:
     acct = EnergyAccount(warmup_s=100.0)
     for k in range(0, 301):
         t = float(k)
-        acct.measured_consumed.add(t, 2000.0)
-        acct.twin_consumed.add(t, 2000.0 if t < 100 else 2020.0)
-        acct.measured_solar.add(t, 500.0)
-        acct.twin_solar.add(t, 500.0)
+        acct.add_consumed(t, 2000.0)
+        acct.add_solar(t, 500.0)
+        if k:
+            acct.add_twin(t - 1.0, t, 2000.0 if t <= 100 else 2020.0, 500.0)
         acct.tick(t)
     rec = acct.record()
     assert set(rec) == {"measured_consumed_kwh", "twin_consumed_kwh", "measured_solar_kwh",

@@ -154,3 +154,56 @@ def test_gaps_in_the_accelerometer_stream_fall_back_to_the_speed_derivative() ->
     full = run_twin(records, cfg).energy()["consumed_error_pct"]
     holed = run_twin(gappy, cfg).energy()["consumed_error_pct"]
     assert abs(holed - full) < 1.0, (full, holed)  # held accel: 1.4 points off
+
+
+def test_params_count_what_each_learner_took_and_why_it_skipped_the_rest() -> None:
+    tw = Twin(TwinConfig(learner_stale_s=30.0))
+    for rec in synthetic_records(90.0, lux=65535.0):  # a saturated light sensor all along
+        tw.on_record(*rec)
+    p = tw.params()
+    assert p["learner_accepted"]["road_load"] > 80  # steady cruise: the road load learns
+    assert p["learner_accepted"]["lux"] == 0
+    assert p["learner_rejected"]["lux"] == {"clipped": p["learner_rejected"]["lux"]["clipped"]}
+    assert p["learner_rejected"]["lux"]["clipped"] > 80
+    # no update for more than learner_stale_s of driving: a warning naming the reason
+    assert any(w.startswith("lux: no update") and "clipped" in w for w in p["learner_warnings"])
+    assert not any(w.startswith("road_load") for w in p["learner_warnings"])
+
+
+def test_soc_from_the_pack_the_car_file_describes() -> None:
+    """A 30-cell pack of 18650PF cells at 40 % SOC: the twin starts near 0.40 from the
+    voltage, not at 0.9 from a 96 V guess (issue #18), and says how it got there."""
+    from twin_runtime.battery import EcmParams
+
+    pack = EcmParams.for_cells(30, 29.0, "ncr18650pf")
+    v = pack.ocv(0.40) - 12.0 * 0.08
+    cfg = TwinConfig(battery_kwh=3.0, battery_series_cells=30, battery_capacity_ah=29.0,
+                     battery_cell="ncr18650pf")
+    tw = Twin(cfg)
+    for rec in synthetic_records(30.0, voltage_v=v, bus_power_w=12.0 * v + 650.0):
+        tw.on_record(*rec)
+    p = tw.params()
+    assert p["battery_capacity_ah"] == 29.0
+    assert p["soc_initial_source"] in ("rest_ocv", "loaded_ocv")
+    assert p["soc_initial"] == pytest.approx(0.40, abs=0.03)
+    assert tw.state()["soc"] == pytest.approx(0.40 - 12.0 * 30 / 3600 / 29.0, abs=0.03)
+    # without the build the pack is a generic 96 V guess that reads 108 V as nearly full:
+    # the issue's 0.89 against a true 0.48
+    guessed = Twin(TwinConfig(battery_kwh=3.0))
+    for rec in synthetic_records(10.0, voltage_v=v):
+        guessed.on_record(*rec)
+    assert guessed.state()["soc"] > 0.8
+
+
+def test_a_car_cruising_near_its_rated_torque_still_learns() -> None:
+    """Issue #18: the old gate skipped every interval above 90 % of the rated torque, so a
+    heavy car on a rough surface cruising there left its road load at the seed (13 updates
+    in 30 min). Only a full-torque *ramp* is skipped now."""
+    cfg = TwinConfig(motor_max_torque_nm=80.0)
+    # 11.1 m/s on 0.28 m wheels at ~76 Nm: ~3.0 kW at the wheel, ~3.5 kW on the bus
+    tw = run_twin(list(synthetic_records(120.0, bus_power_w=3500.0)), cfg)
+    p = tw.params()
+    assert p["learner_accepted"]["road_load"] > 100
+    assert "torque_limit_ramp" not in p["learner_rejected"]["road_load"]
+    seed_n = cfg.crr * cfg.mass_kg * 9.80665
+    assert p["road_load_n"] > seed_n + 50.0  # it moved to explain the measured power

@@ -211,7 +211,8 @@ def test_replay_and_fit_take_the_car_the_log_recorded(
     out = tmp_path / "replay.json"
     status, text, err = run(capsys, "replay", str(heavy_drive), "--json", str(out))
     assert status == 0, err
-    assert "the log's own [twin.car] (7 values)" in text
+    team = load_scenario("heavy-wide-track").team_car()
+    assert f"the log's own [twin.car] ({len(team)} values)" in text
     files = sorted(heavy_drive.rglob("seg-*.mcap"))
     heavy = Twin(TwinConfig(**load_scenario("heavy-wide-track").team_car()))
     expected = replay(heavy, read_records(files, heavy.input_topics))["energy"]
