@@ -6,10 +6,14 @@ v = OCV(SOC, T) + M(SOC)·h + M0·s − R0(SOC, T)·I − u1 − u2 − u3, disc
 - h ∈ [−1, 1] is Plett's dynamic hysteresis state, dh/dt = −γ·|I|/Q·(h + sgn I), so it
   runs to −1 on discharge and +1 on charge; s is the sign of the last non-zero current
   (the instantaneous hysteresis term M0);
-- R0, R1, τ1 = R1·C1, R2, τ2 = R2·C2 are tables over (SOC, T), interpolated bilinearly and
-  held at the table's edges in SOC; beyond the tables' temperatures the resistances follow
-  exp(−β·(T − T_edge)) (an Arrhenius-like extrapolation, β from the tables or the fit);
-  R1 and R2 fall with the current as 1/(1 + |I|/I_ref) (charge transfer is not ohmic);
+- R0, R1, τ1 = R1·C1, R2, τ2 = R2·C2 are tables over (SOC, T), interpolated linearly in SOC
+  and log-linearly in T (Arrhenius-like), held at the table's edges in SOC; beyond the
+  tables' temperatures the resistances follow exp(−β·(T − T_edge)) (β from the tables or
+  the fit);
+  R0 (and R3 = r3_ratio·R0) falls with the current as 1/(1 + c(T)·|I|), c per table
+  temperature from the HPPC pulses of 1.45–17.4 A (charge transfer is not ohmic: a
+  Butler–Volmer-like roll-off; R0 at the sampled current, R3 at the step's mean), and R1,
+  R2, R3 as 1/(1 + |I|/I_ref) (one I_ref the drives fit; 0 = off);
 - u3 is an optional third pair, R3 = r3_ratio·R0(SOC, T) with one τ3, that the drive
   cycles fit: a sub-second one (the 1 Hz samples fall a fraction of a second after the
   profile's current steps) or a slow (diffusion) one.
@@ -59,8 +63,11 @@ class CellEcmParams:
     hyst_gamma: float = 50.0
     ocv_ref_c: float = 25.0
     r_temp_coeff_per_k: float = 0.0  # β: dln R/dT (−) beyond the tables' temperatures
-    # R1, R2 fall with current (charge transfer is not ohmic): R/(1 + |I|/I_ref); 0 = off
+    # R1, R2, R3 fall with current (charge transfer is not ohmic): R/(1 + |I|/I_ref); 0 = off
     r_current_ref_a: float = 0.0
+    # R0 (and R3) fall with the current as 1/(1 + c(T)·|I|), c per table temperature (1/A,
+    # linear in T between them, held at the ends); () = off
+    r_current_coeff_per_a: tuple[float, ...] = ()
     # a third pair the drive cycles fit: R3 = r3_ratio·R0(SOC, T), τ3; 0 = off
     r3_ratio: float = 0.0
     tau3_s: float = 3000.0
@@ -87,6 +94,10 @@ class CellEcmParams:
                                  f"[temperature][soc]")
             if any(v <= 0 for row in tab for v in row):
                 raise ValueError(f"{name} values must be positive")
+        if self.r_current_coeff_per_a and (
+                len(self.r_current_coeff_per_a) != shape[0]
+                or any(c < 0 for c in self.r_current_coeff_per_a)):
+            raise ValueError("r_current_coeff_per_a needs one value ≥ 0 per table temperature")
         if self.current_hold not in HOLDS:
             raise ValueError(f"current_hold must be one of {', '.join(HOLDS)}")
         if self.capacity_ah <= 0 or self.hyst_gamma < 0:
@@ -103,7 +114,8 @@ class CellEcmParams:
         d = {k: getattr(self, k) for k in (
             "capacity_ah", "ocv_soc", "ocv_v", "ocv_dvdt_v_k", "hyst_v", "table_soc",
             "table_temp_c", "r0_ohm", "r1_ohm", "tau1_s", "r2_ohm", "tau2_s", "hyst_inst_v",
-            "hyst_gamma", "ocv_ref_c", "r_temp_coeff_per_k", "r_current_ref_a", "r3_ratio",
+            "hyst_gamma", "ocv_ref_c", "r_temp_coeff_per_k", "r_current_ref_a",
+            "r_current_coeff_per_a", "r3_ratio",
             "tau3_s", "r0_charge_factor", "current_hold", "notes")}
         d["c1_f"] = [[t / r for t, r in zip(tr, rr, strict=True)]
                      for tr, rr in zip(self.tau1_s, self.r1_ohm, strict=True)]
@@ -146,8 +158,8 @@ def _locate(xs: Sequence[float], x: float) -> tuple[int, int, float]:
 
 def table_values(p: CellEcmParams, soc: float, temperature_c: float
                  ) -> tuple[float, float, float, float, float]:
-    """(R0, R1, τ1, R2, τ2) at (SOC, T), bilinear in the tables (resistances extrapolated
-    in T by β beyond them)."""
+    """(R0, R1, τ1, R2, τ2) at (SOC, T): linear in SOC, log-linear in T between the tables
+    (resistances extrapolated in T by β beyond them)."""
     ts = p.table_temp_c
     ti, tj, wt = _locate(ts, temperature_c)
     si, sj, ws = _locate(p.table_soc, soc)
@@ -156,7 +168,7 @@ def table_values(p: CellEcmParams, soc: float, temperature_c: float
         a, b = tab[ti], tab[tj]
         lo = a[si] + ws * (a[sj] - a[si])
         hi = b[si] + ws * (b[sj] - b[si])
-        out.append(lo + wt * (hi - lo))
+        out.append(lo * (hi / lo) ** wt if wt else lo)  # log-linear in T (Arrhenius-like)
     f = 1.0
     if p.r_temp_coeff_per_k:
         if temperature_c > ts[-1]:
@@ -164,6 +176,14 @@ def table_values(p: CellEcmParams, soc: float, temperature_c: float
         elif temperature_c < ts[0]:
             f = math.exp(-p.r_temp_coeff_per_k * (temperature_c - ts[0]))
     return out[0] * f, out[1] * f, out[2], out[3] * f, out[4]
+
+
+def current_coeff(p: CellEcmParams, temperature_c: float) -> float:
+    """c(T) (1/A) of the resistances' current roll-off 1/(1 + c·|I|): 0 when off."""
+    cs = p.r_current_coeff_per_a
+    if not cs:
+        return 0.0
+    return _interp1(p.table_temp_c, cs, temperature_c)
 
 
 def ocv(p: CellEcmParams, soc: float, temperature_c: float) -> float:
@@ -218,13 +238,18 @@ def cell_step(p: CellEcmParams, st: CellState, current_mean_a: float, dt_s: floa
     i_mean = current_mean_a
     soc = st.soc - i_mean * dt_s / (3600.0 * p.capacity_ah)
     r0, r1, tau1, r2, tau2 = table_values(p, st.soc, temperature_c)
+    c = current_coeff(p, temperature_c)
+    if c:
+        f = 1.0 / (1.0 + c * abs(i_mean))
+        r0 *= f
+    r3 = r0 * p.r3_ratio
     if p.r_current_ref_a > 0:
         f = 1.0 / (1.0 + abs(i_mean) / p.r_current_ref_a)
-        r1, r2 = r1 * f, r2 * f
+        r1, r2, r3 = r1 * f, r2 * f, r3 * f
     hold = p.current_hold
     u1 = _rc(st.u1_v, r1, tau1, i_mean, dt_s, ends, hold)
     u2 = _rc(st.u2_v, r2, tau2, i_mean, dt_s, ends, hold)
-    u3 = (_rc(st.u3_v, r0 * p.r3_ratio, p.tau3_s, i_mean, dt_s, ends, hold)
+    u3 = (_rc(st.u3_v, r3, p.tau3_s, i_mean, dt_s, ends, hold)
           if p.r3_ratio else 0.0)
     h, s = st.h, st.s
     if abs(i_mean) > CURRENT_DEADBAND_A:
@@ -241,6 +266,9 @@ def cell_voltage(p: CellEcmParams, st: CellState, current_a: float, temperature_
     r0 = table_values(p, st.soc, temperature_c)[0]
     if current_a < 0.0:
         r0 *= p.r0_charge_factor
+    c = current_coeff(p, temperature_c)
+    if c:
+        r0 /= 1.0 + c * abs(current_a)
     return (ocv(p, st.soc, temperature_c) + _interp1(p.ocv_soc, p.hyst_v, st.soc) * st.h
             + p.hyst_inst_v * st.s - r0 * current_a - st.u1_v - st.u2_v - st.u3_v)
 

@@ -3,7 +3,8 @@
 - OCV(SOC) from the relaxed HPPC rest voltages with the C/20 discharge branch's shape
   between them, at each HPPC temperature (dOCV/dT from two), or from the C/20 test alone;
   the hysteresis magnitude from the C/20 test's half-difference of its branches;
-- R0, R1/τ1, R2/τ2 tables over (SOC, T) from HPPC tests (:mod:`twin_runtime.hppc`);
+- R0, R1/τ1, R2/τ2 tables over (SOC, T) from HPPC tests (:mod:`twin_runtime.hppc`), and
+  R0's current roll-off per temperature from all their pulse currents;
 - drive cycles refine global scales of the tables, a third (sub-second) pair, the
   hysteresis rate γ and M0, the capacity and an OCV correction (variable projection: the
   scales are linear for fixed τ and γ); the RC currents come from the tester's Ah counter;
@@ -192,18 +193,22 @@ def _median3(x: np.ndarray) -> np.ndarray:
 
 
 def hppc_tables(recs: Sequence[Any], ocv_soc: Sequence[float], ocv_v: Any,
-                capacity_ah: float, smooth: bool = True
+                capacity_ah: float, smooth: bool = True, current_rolloff: bool = True
                 ) -> tuple[tuple[float, ...], tuple[float, ...], dict, dict]:
     """(SOC grid, temperatures, {key: table [temperature][soc]}, info) from HPPC tests: per
     level medians of the pulse fits (a running median of three levels over SOC with
-    ``smooth``), each test resampled onto the SOC levels of the test with the most."""
+    ``smooth``), each test resampled onto the SOC levels of the test with the most. With
+    ``current_rolloff`` each test's c of R/(1 + c·|I|) from all its pulse currents
+    (``r_current_coeff_per_a``), the pulse fits taken back to zero current by it."""
     per_temp = []
     n_pulses = []
     rms = []
     for r in recs:
         fits = hppc.fit_hppc(r, ocv_soc, ocv_v, capacity_ah)
+        c = hppc.current_rolloff(r, capacity_ah) if current_rolloff else 0.0
+        fits = [replace(f, r0_ohm=f.r0_ohm * (1.0 + c * f.pulse.current_a)) for f in fits]
         socs, vals, temp = hppc.level_tables(fits)
-        per_temp.append((temp, socs, vals))
+        per_temp.append((temp, socs, vals, c))
         n_pulses.append(len(fits))
         rms.append(float(np.median([f.rmse_mv for f in fits])))
     per_temp.sort(key=lambda x: x[0])
@@ -215,7 +220,7 @@ def hppc_tables(recs: Sequence[Any], ocv_soc: Sequence[float], ocv_v: Any,
     tables: dict[str, tuple[tuple[float, ...], ...]] = {}
     for k in TABLE_KEYS:
         rows = []
-        for _, socs, vals in per_temp:
+        for _, socs, vals, _ in per_temp:
             # log-interpolate: resistances and τ vary by decades at low SOC
             logs = np.interp(grid, socs, np.log(vals[k]))
             if smooth:
@@ -224,6 +229,9 @@ def hppc_tables(recs: Sequence[Any], ocv_soc: Sequence[float], ocv_v: Any,
         tables[k] = tuple(rows)
     info = {"hppc_pulses_fitted": n_pulses, "hppc_pulse_fit_rmse_mv_median": rms,
             "hppc_temperatures_c": list(temps), "hppc_soc_levels": len(grid)}
+    if current_rolloff:
+        tables["r_current_coeff_per_a"] = tuple(float(x[3]) for x in per_temp)  # type: ignore[misc]
+        info["hppc_current_rolloff_per_a"] = [round(x[3], 5) for x in per_temp]
     return grid, temps, tables, info
 
 
@@ -234,7 +242,8 @@ def _table_series(p: CellEcmParams, soc: np.ndarray, temp: np.ndarray) -> dict[s
     ts = np.asarray(p.table_temp_c)
     edge = np.clip(temp, ts[0], ts[-1])
     f = np.exp(-p.r_temp_coeff_per_k * (temp - edge))
-    out = {}
+    cs = p.r_current_coeff_per_a
+    out = {"rolloff": (np.interp(temp, ts, cs) if cs else np.zeros_like(temp))}
     for k in TABLE_KEYS:
         tab = np.asarray(getattr(p, k))
         rows = np.array([np.interp(soc, p.table_soc, row) for row in tab])
@@ -245,21 +254,23 @@ def _table_series(p: CellEcmParams, soc: np.ndarray, temp: np.ndarray) -> dict[s
             j = np.clip(np.searchsorted(ts, tc, side="right") - 1, 0, len(ts) - 2)
             w = (tc - ts[j]) / (ts[j + 1] - ts[j])
             idx = np.arange(len(soc))
-            out[k] = rows[j, idx] + w * (rows[j + 1, idx] - rows[j, idx])
+            out[k] = rows[j, idx] * (rows[j + 1, idx] / rows[j, idx]) ** w  # log-linear in T
         if k.startswith("r"):
             out[k] = out[k] * f
     return out
 
 
 def _rc_series(d: _Drive, r: np.ndarray, tau: np.ndarray, i_ref: float = 0.0,
-               hold: str = "mean") -> np.ndarray:
+               hold: str = "mean", coeff: np.ndarray | None = None) -> np.ndarray:
     """u of one RC pair along a drive with time-varying R and τ, as the scalar step: each
     interval's mean current (held, or the quadratic through its ends), parameters at each
-    interval's start."""
+    interval's start; R rolled off by 1/(1 + coeff·|I|) and 1/(1 + |I|/i_ref)."""
     dt = np.diff(d.t)
     tt = tau[:-1]
     a = np.exp(-dt / tt)
     rr = r[:-1]
+    if coeff is not None:
+        rr = rr / (1.0 + coeff[:-1] * np.abs(d.im))
     if i_ref > 0:
         rr = rr / (1.0 + np.abs(d.im) / i_ref)
     if hold == "mean":
@@ -311,9 +322,10 @@ def _basis(p: CellEcmParams, d: _Drive, tau_scale: tuple[float, float], gamma: f
     soc = 1.0 - d.ah / p.capacity_ah
     tab = _table_series(p, soc, d.temp)
     hold = p.current_hold
+    c = tab["rolloff"]
     u1 = _rc_series(d, tab["r1_ohm"], tab["tau1_s"] * tau_scale[0], p.r_current_ref_a, hold)
     u2 = _rc_series(d, tab["r2_ohm"], tab["tau2_s"] * tau_scale[1], p.r_current_ref_a, hold)
-    u3 = _rc_series(d, tab["r0_ohm"], np.full(len(d.t), tau3_s), p.r_current_ref_a, hold)
+    u3 = _rc_series(d, tab["r0_ohm"], np.full(len(d.t), tau3_s), p.r_current_ref_a, hold, c)
     h, s = _hyst_series(d.t, d.im, gamma, p.capacity_ah)
     m = np.interp(soc, p.ocv_soc, p.hyst_v)
     # the discharge branch (h = −1) is the anchor; the fitted kM scales M above it
@@ -321,7 +333,7 @@ def _basis(p: CellEcmParams, d: _Drive, tau_scale: tuple[float, float], gamma: f
            + np.interp(soc, p.ocv_soc, p.ocv_dvdt_v_k) * (d.temp - p.ocv_ref_c))
     h = h + 1.0
     hats = [np.interp(soc, OCV_KNOTS, np.eye(len(OCV_KNOTS))[j]) for j in range(len(OCV_KNOTS))]
-    r0i = tab["r0_ohm"] * d.cur
+    r0i = tab["r0_ohm"] * d.cur / (1.0 + c * np.abs(d.cur))
     cols = np.column_stack([-np.maximum(r0i, 0.0), -u1, -u2, m * h, s, -u3,
                             -np.minimum(r0i, 0.0), *hats])
     return cols, d.v - ocv
@@ -355,14 +367,14 @@ N_SCALES = 7  # the linear scales before the OCV correction's knots in the refin
 
 
 def refine_on_drives(p: CellEcmParams, drives: Sequence[_Drive], third_pair: str = "none",
-                     ocv_fix: bool = True, fit_capacity: bool = True
-                     ) -> tuple[CellEcmParams, dict]:
+                     ocv_fix: bool = True, fit_capacity: bool = True,
+                     fit_current_ref: bool = True) -> tuple[CellEcmParams, dict]:
     """Fit global scales of R0 (on discharge and on charge), R1, R2, R3, M, the value of M0
     and an OCV correction (linear), and τ1, τ2 scales, τ3, γ, the capacity (unless
     ``fit_capacity`` is off), I_ref (and β with one table temperature) (outer least squares)
     to drive cycles: the refined parameters and what was fitted. ``third_pair`` is
     ``"fast"`` (sub-second), ``"slow"`` (diffusion) or ``"none"``; ``ocv_fix`` off holds
-    the OCV as given."""
+    the OCV as given; ``fit_current_ref`` off holds I_ref off."""
     from scipy.optimize import least_squares, lsq_linear
 
     nk = len(OCV_KNOTS)
@@ -377,7 +389,7 @@ def refine_on_drives(p: CellEcmParams, drives: Sequence[_Drive], third_pair: str
     def inner(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         ts = (math.exp(x[0]), math.exp(x[1]))
         gamma = math.exp(x[2])
-        pq = replace(p, capacity_ah=p.capacity_ah * x[3], r_current_ref_a=math.exp(x[4]),
+        pq = replace(p, capacity_ah=p.capacity_ah * x[3], r_current_ref_a=i_ref(x[4]),
                      r_temp_coeff_per_k=x[6] if fit_beta else p.r_temp_coeff_per_k)
         parts = [_basis(pq, d, ts, gamma, math.exp(x[5])) for d in drives]
         a = np.vstack([c for c, _ in parts])
@@ -392,13 +404,17 @@ def refine_on_drives(p: CellEcmParams, drives: Sequence[_Drive], third_pair: str
                          bounds=(lb, ub))
         return sol.x, a @ sol.x - y
 
+    def i_ref(lx: float) -> float:
+        return math.exp(lx) if fit_current_ref else 0.0
+
     # β (dln R/dT beyond the tables) is fitted only when there is one table temperature
     fit_beta = len(p.table_temp_c) == 1
     t3 = TAU3_BOUNDS_S[third_pair]
     cap = CAPACITY_SCALE_BOUNDS if fit_capacity else (1.0 - 1e-9, 1.0 + 1e-9)
-    lo = np.array([*np.log([TAU1_SCALE_MIN, 0.2, 1.0]), cap[0], math.log(0.5),
+    iref = (0.5, 1e3) if fit_current_ref else (10.0, 10.0 + 1e-6)  # held: I_ref off
+    lo = np.array([*np.log([TAU1_SCALE_MIN, 0.2, 1.0]), cap[0], math.log(iref[0]),
                    math.log(t3[0]), 0.0])
-    hi = np.array([*np.log([5.0, 5.0, 2000.0]), cap[1], math.log(1e3),
+    hi = np.array([*np.log([5.0, 5.0, 2000.0]), cap[1], math.log(iref[1]),
                    math.log(t3[1]), BETA_MAX_PER_K])
     best = None
     tau3_0 = math.sqrt(t3[0] * t3[1])
@@ -424,7 +440,7 @@ def refine_on_drives(p: CellEcmParams, drives: Sequence[_Drive], third_pair: str
                             for v, m, f in zip(p.ocv_v, p.hyst_v, fix, strict=True)),
                 hyst_gamma=float(math.exp(res.x[2])),
                 capacity_ah=p.capacity_ah * float(res.x[3]),
-                r_current_ref_a=float(math.exp(res.x[4])),
+                r_current_ref_a=i_ref(float(res.x[4])),
                 r3_ratio=k3 / k0 if third_pair != "none" else 0.0, r0_charge_factor=kc / k0,
                 tau3_s=float(math.exp(res.x[5])),
                 r_temp_coeff_per_k=float(res.x[6]) if fit_beta else p.r_temp_coeff_per_k)
@@ -432,7 +448,7 @@ def refine_on_drives(p: CellEcmParams, drives: Sequence[_Drive], third_pair: str
             "scale_tau2": math.exp(res.x[1]), "scale_hysteresis": km,
             "hyst_inst_mv": m0 * 1e3, "hyst_gamma": float(math.exp(res.x[2])),
             "capacity_ah": p.capacity_ah * float(res.x[3]),
-            "r_current_ref_a": float(math.exp(res.x[4])),
+            "r_current_ref_a": i_ref(float(res.x[4])),
             "r_temp_coeff_per_k": (f"{float(res.x[6]):.4f} (fitted on the drive cycles)"
                                    if fit_beta else
                                    f"{p.r_temp_coeff_per_k:.4f} (held at the tables' edges)"),
@@ -491,7 +507,8 @@ def fit_cell_model(train: Sequence[Any], *, capacity_ah: float = C20_CAPACITY_AH
                    soc_source: str = "counter", try_residual: bool = True,
                    ocv_source: str = "hppc", third_pair: str = "fast",
                    ocv_fix: bool = True, current_hold: str = "step",
-                   fit_capacity: bool = True) -> CellModel:
+                   fit_capacity: bool = True, current_rolloff: bool = True,
+                   fit_current_ref: bool = True) -> CellModel:
     """Fit the whole model on ``train`` (a C/20 test, HPPC tests, drive cycles); the keywords
     choose the variants measured in docs/TWIN.md (defaults: the best LA92 fit and validation)."""
     t0 = time.perf_counter()
@@ -515,7 +532,8 @@ def fit_cell_model(train: Sequence[Any], *, capacity_ah: float = C20_CAPACITY_AH
     else:
         raise ValueError(f"ocv_source must be 'hppc' or 'c20', not {ocv_source!r}")
     info.update(e_info)
-    grid, temps, tables, h_info = hppc_tables(kinds["hppc"], OCV_GRID, ocv_v, capacity_ah)
+    grid, temps, tables, h_info = hppc_tables(kinds["hppc"], OCV_GRID, ocv_v, capacity_ah,
+                                              current_rolloff=current_rolloff)
     info.update(h_info)
     p = CellEcmParams(capacity_ah=capacity_ah, ocv_soc=OCV_GRID,
                       ocv_v=tuple(float(x) for x in ocv_v),
@@ -532,11 +550,13 @@ def fit_cell_model(train: Sequence[Any], *, capacity_ah: float = C20_CAPACITY_AH
         cuts = [int(len(d.t) * (1.0 - VALIDATION_FRAC)) for d in drives]
         if try_residual:
             fit_part = [_cut(d, 0, c) for d, c in zip(drives, cuts, strict=True)]
-            p_fit, _ = refine_on_drives(p, fit_part, third_pair, ocv_fix, fit_capacity)
+            p_fit, _ = refine_on_drives(p, fit_part, third_pair, ocv_fix, fit_capacity,
+                                        fit_current_ref)
             residual, v_info = _choose_residual(p_fit, kinds["drive"], drives, cuts,
                                                 soc_source)
             info["validation"] = v_info
-        p, r_info = refine_on_drives(p, drives, third_pair, ocv_fix, fit_capacity)
+        p, r_info = refine_on_drives(p, drives, third_pair, ocv_fix, fit_capacity,
+                                      fit_current_ref)
         info["refine"] = r_info
         if residual is not None:  # refit on the whole training span against the final ECM
             residual = _fit_residual(p, kinds["drive"], drives, len_frac=1.0,

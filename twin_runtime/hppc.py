@@ -198,3 +198,44 @@ def rest_voltages(rec: Any, capacity_ah: float) -> tuple[np.ndarray, np.ndarray]
         socs.append(p.soc)
         volts.append(float(rec.voltage_v[p.i_rest]))
     return np.asarray(socs), np.asarray(volts)
+
+
+ROLLOFF_AT_S = 1.0  # the pulse resistance the current roll-off is identified on
+
+
+def pulse_resistance(rec: Any, p: Pulse, at_s: float = ROLLOFF_AT_S) -> float:
+    """(v_rest − v(t_on + at_s)) / I: the pulse's resistance ``at_s`` into it (nan when the
+    pulse is shorter, e.g. cut by the 2.5 V limit)."""
+    t, v = rec.t_s, rec.voltage_v
+    k = p.i_on + int(np.searchsorted(t[p.i_on:p.i_off + 1] - t[p.i_rest], at_s)) - 1
+    if k > p.i_off or t[p.i_off] - t[p.i_rest] < at_s - 0.5:
+        return math.nan
+    return float((v[p.i_rest] - v[k]) / p.current_a)
+
+
+def current_rolloff(rec: Any, capacity_ah: float, at_s: float = ROLLOFF_AT_S,
+                    soc_tol: float = 0.04) -> float:
+    """c (1/A) of R(I) = R(0)/(1 + c·|I|) from the discharge pulses of every current at each
+    SOC level: least squares in log R with one R(0) per level (levels with ≥ 3 pulses)."""
+    pts = [(p.soc, p.current_a, pulse_resistance(rec, p, at_s))
+           for p in find_pulses(rec, capacity_ah) if p.current_a > 0]
+    pts = [x for x in pts if math.isfinite(x[2]) and x[2] > 0]
+    pts.sort(key=lambda x: -x[0])
+    levels: list[list[tuple[float, float, float]]] = []
+    for x in pts:
+        if levels and levels[-1][0][0] - x[0] < soc_tol:
+            levels[-1].append(x)
+        else:
+            levels.append([x])
+    levels = [g for g in levels if len(g) >= 3 and np.ptp([x[1] for x in g]) > 2.0]
+    if not levels:
+        return 0.0
+    cs = np.linspace(0.0, 0.1, 401)
+    best = (math.inf, 0.0)
+    for c in cs:
+        sse = 0.0
+        for g in levels:
+            y = np.array([math.log(x[2]) + math.log1p(c * x[1]) for x in g])
+            sse += float(np.sum((y - y.mean()) ** 2))
+        best = min(best, (sse, float(c)))
+    return best[1]

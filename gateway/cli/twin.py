@@ -366,7 +366,8 @@ def _add_battery_parser(sub: Any) -> None:
                        description="Fits the cell model on the --train files (OCV(SOC, T) "
                        "from the relaxed HPPC rest voltages with the C/20 test's shape, "
                        "hysteresis from the C/20 test, R0/R1/C1/R2/C2 tables over SOC and T "
-                       "from HPPC tests, drive cycles to refine it, SOC and the RC currents "
+                       "and R0's current roll-off per temperature from HPPC tests, drive "
+                       "cycles to refine it, SOC and the RC currents "
                        "from the tester's Ah counter; a residual SVR only if it wins on a "
                        "time-ordered validation) and prints its terminal-voltage RMSE on the "
                        "--test files (CSV: time_s,current_a,voltage_v,temperature_c,"
@@ -418,7 +419,8 @@ def run_battery(args: argparse.Namespace) -> int:
         "validation": info.get("validation"), "ocv": info.get("ocv"),
         "entropic": info.get("entropic"),
         "hppc": {k: info.get(k) for k in ("hppc_temperatures_c", "hppc_pulses_fitted",
-                                          "hppc_pulse_fit_rmse_mv_median")}}
+                                          "hppc_pulse_fit_rmse_mv_median",
+                                          "hppc_current_rolloff_per_a")}}
     if args.json:
         print(json.dumps(out, indent=2, default=str))
         return EXIT_OK

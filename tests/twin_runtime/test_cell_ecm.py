@@ -41,10 +41,10 @@ def params(**kw: object) -> CellEcmParams:
     return CellEcmParams(**base)  # type: ignore[arg-type]
 
 
-def test_tables_are_bilinear_and_held_at_the_edges() -> None:
+def test_tables_are_linear_in_soc_log_linear_in_t_and_held_at_the_edges() -> None:
     p = params()
     r0, *_ = table_values(p, 0.25, 17.5)
-    assert r0 == pytest.approx(0.5 * (0.035 + 0.0225))
+    assert r0 == pytest.approx(math.sqrt(0.035 * 0.0225))
     assert table_values(p, 1.5, 40.0) == table_values(p, 1.0, 25.0)
     q = replace(p, r_temp_coeff_per_k=0.02)
     assert table_values(q, 0.5, 35.0)[0] == pytest.approx(0.02 * math.exp(-0.2))
@@ -108,7 +108,20 @@ def test_quadratic_hold_step_is_exact() -> None:
     assert abs(held.u1_v - one.u1_v) > 1e-4
 
 
-@pytest.mark.parametrize("hold", ["mean", "quadratic"])
+def test_current_rolloff_lowers_r0_at_the_sampled_current() -> None:
+    """R0/(1 + c(T)·|I|) with c linear in T between the tables; () is off."""
+    p = params(r_current_coeff_per_a=(0.02, 0.004))
+    st = CellState(0.5, h=-1.0, s=-1.0)
+    off = replace(p, r_current_coeff_per_a=())
+    for temp, c in ((25.0, 0.004), (10.0, 0.02), (17.5, 0.012), (40.0, 0.004)):
+        r0 = table_values(p, 0.5, temp)[0]
+        drop = cell_voltage(off, st, 0.0, temp) - cell_voltage(p, st, 10.0, temp)
+        assert drop == pytest.approx(r0 * 10.0 / (1.0 + c * 10.0), rel=1e-9)
+    with pytest.raises(ValueError, match="one value"):
+        params(r_current_coeff_per_a=(0.01,))
+
+
+@pytest.mark.parametrize("hold", ["mean", "quadratic", "step"])
 def test_scalar_step_and_fitting_basis_agree(hold: str) -> None:
     """The vectorised simulation the fit uses is the scalar step, sample for sample."""
     rng = np.random.default_rng(1)
@@ -118,7 +131,9 @@ def test_scalar_step_and_fitting_basis_agree(hold: str) -> None:
     # a counter that saw more than the samples: the interval means differ from the samples
     im = 0.5 * (i[1:] + i[:-1]) + rng.normal(0.0, 0.3, len(t) - 1)
     ah = np.concatenate(([0.0], np.cumsum(im * np.diff(t)))) / 3600.0
-    p = replace(params(), r_temp_coeff_per_k=0.02, r0_charge_factor=1.3, current_hold=hold)
+    p = replace(params(), r_temp_coeff_per_k=0.02, r0_charge_factor=1.3, current_hold=hold,
+                r_current_coeff_per_a=(0.02, 0.005), r_current_ref_a=40.0, r3_ratio=0.6,
+                tau3_s=0.3)
     rec = CellRecord("synthetic", t, i, np.zeros_like(t), temp, ah)
     v_scalar = simulate_cell(p, t, i, temp, soc=1.0 - ah / p.capacity_ah, discharged_ah=ah)
     v_vector = cell_fit.simulate_model_voltage(p, rec)

@@ -30,9 +30,10 @@ TRUE = {"r0": 0.020, "rf": 0.008, "tauf": 0.2, "r1": 0.010, "tau1": 8.0, "r2": 0
         "tau2": 150.0, "slope": 0.30}
 
 
-def synthetic_hppc(amps: tuple[float, ...] = (1.5, 3.0, 6.0), v_rest: float = 3.9) -> Rec:
+def synthetic_hppc(amps: tuple[float, ...] = (1.5, 3.0, 6.0), v_rest: float = 3.9,
+                   rolloff: float = 0.0) -> Rec:
     """Pulses of 10 s at 10 Hz, 2 s of rest before, 20 min relaxation (1 Hz, then 1/30 Hz),
-    voltage from the same 3-RC law the fit assumes."""
+    voltage from the same 3-RC law the fit assumes (every R × 1/(1 + rolloff·|I|))."""
     ts, cur = [], []
     t = 0.0
     for a in amps:
@@ -59,10 +60,11 @@ def synthetic_hppc(amps: tuple[float, ...] = (1.5, 3.0, 6.0), v_rest: float = 3.
     t_s = np.asarray(ts)
     i = np.asarray(cur)
     ah = np.concatenate(([0.0], np.cumsum(0.5 * (i[1:] + i[:-1]) * np.diff(t_s)))) / 3600.0
-    v = (v_rest - TRUE["slope"] * ah - TRUE["r0"] * i
-         - TRUE["rf"] * hppc.rc_response(t_s, i, TRUE["tauf"])
-         - TRUE["r1"] * hppc.rc_response(t_s, i, TRUE["tau1"])
-         - TRUE["r2"] * hppc.rc_response(t_s, i, TRUE["tau2"]))
+    ie = i / (1.0 + rolloff * np.abs(i))  # each pulse's current is constant: R(I)·I exactly
+    v = (v_rest - TRUE["slope"] * ah - TRUE["r0"] * ie
+         - TRUE["rf"] * hppc.rc_response(t_s, ie, TRUE["tauf"])
+         - TRUE["r1"] * hppc.rc_response(t_s, ie, TRUE["tau1"])
+         - TRUE["r2"] * hppc.rc_response(t_s, ie, TRUE["tau2"]))
     # the instantaneous step as a tester sees it: the first sample on carries the full I·R0
     return Rec("synthetic", t_s, i, v, np.full_like(t_s, 25.0), ah)
 
@@ -90,6 +92,14 @@ def test_fit_pulse_recovers_known_parameters() -> None:
         assert f.tau1_s == pytest.approx(TRUE["tau1"], rel=0.15)
         assert f.r2_ohm == pytest.approx(TRUE["r2"], rel=0.1)
         assert f.tau2_s == pytest.approx(TRUE["tau2"], rel=0.1)
+
+
+@pytest.mark.parametrize("c", [0.0, 0.012])
+def test_current_rolloff_recovers_c_from_pulses_of_five_currents(c: float) -> None:
+    rec = synthetic_hppc((1.45, 2.9, 5.8, 11.6, 17.4), rolloff=c)
+    assert hppc.current_rolloff(rec, 3.0) == pytest.approx(c, abs=3e-4)
+    p = hppc.find_pulses(rec, 3.0)[0]
+    assert hppc.pulse_resistance(rec, p, 1.0) > TRUE["r0"] / (1.0 + 1.45 * c)
 
 
 def test_level_tables_take_medians_per_soc_level() -> None:

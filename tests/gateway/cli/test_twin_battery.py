@@ -17,11 +17,11 @@ from tests.cli_run import run_subcommand
 DATA = Path(__file__).resolve().parents[3].parent / "shared" / "data" / "battery"
 needs_data = pytest.mark.skipif(not DATA.is_dir(), reason=f"cell data folder {DATA} absent")
 HEADER = "time_s,current_a,voltage_v,temperature_c,discharged_ah,soc_cc\n"
-# Measured on 2026-12-21 (docs/TWIN.md, "Battery on real cells"): US06 25 °C 15.7 mV, US06
-# 10 °C 33.9 mV. The bounds sit ~15 % above, so a change that makes the model worse fails;
+# Measured on 2026-12-21 (docs/TWIN.md, "Battery on real cells"): US06 25 °C 15.4 mV, US06
+# 10 °C 31.7 mV. The bounds sit ~14 % above, so a change that makes the model worse fails;
 # the targets (15 and 25 mV) are not reached, so they are not asserted.
-GUARD_US06_25_MV = 18.0
-GUARD_US06_10_MV = 39.0
+GUARD_US06_25_MV = 17.5
+GUARD_US06_10_MV = 36.0
 FIT_TIMEOUT_S = 900  # one fit is 40–180 s on a loaded 2-core machine
 
 
