@@ -94,7 +94,14 @@ def part_cars(root: Path, procs: bench_cloud.Processes, db_root: str, nats: Nats
         proc.start()
         loads.append(proc)
     ready.set()
-    time.sleep(6.0)  # connected, start-up bursts sent (the schedule runs 10 s after them)
+    # every car's start-up burst stored (the catalog lags by a second at most), then the
+    # steady schedule (40 s after each car's burst) is what the window sees
+    burst = cars * sum(b for t, b, _ in frames if t == 0)
+    end = time.monotonic() + 90
+    while stored_bytes(db) < burst:
+        assert time.monotonic() < end, "the cars' start-up bursts were not stored in 90 s"
+        time.sleep(0.1)
+    time.sleep(1.5)
     assert nats.proc is not None
     b0 = stored_bytes(db)
     r0 = [tree_cpu(p.pid) for p, _, _ in rxs]
@@ -200,10 +207,11 @@ def main() -> None:
                                                  bench_cloud._env("SUNGATE_BENCH_RECORD_S", 60))
                 marks = bench_cloud.flushes(segment)
                 boundaries = [((t - marks[0][0]) / 1e9, end) for t, end in marks]
-                frames = bench_uplink.coded_frames(segment, boundaries, 10.0, 10.0)
+                steady_s = 40.0  # the window (after every burst) lies well inside it
+                frames = bench_uplink.coded_frames(segment, boundaries, 10.0, steady_s)
                 print(f"1. {cars} simulated reference cars (protocol 2) over N fleet "
                       "receivers (--no-decode), JetStream with sync_interval: always")
-                per_car = sum(b for t, b, _ in frames if t > 0) / 10.0  # MCAP B/s, steady
+                per_car = sum(b for t, b, _ in frames if t > 0) / steady_s  # MCAP B/s
                 one = None
                 for n in counts:
                     r = part_cars(root, procs, pg, nats, frames, cars, n)

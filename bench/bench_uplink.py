@@ -332,10 +332,12 @@ def _cars(port: int, n: int, seconds: float, rate_bytes_s: int, ready: object,
         await asyncio.sleep(random.random())
         start = time.monotonic()
         if frames:
+            steady: float | None = None  # the steady schedule starts after the burst
             for t, _n, frame in frames:
-                if t == 0:  # start-up burst; the steady schedule starts after it
-                    start = time.monotonic() + random.random()
-                await asyncio.sleep(max(0.0, start + t - time.monotonic()))
+                if t > 0:  # the start-up burst (t == 0) goes at once, as a backlog does
+                    if steady is None:
+                        steady = time.monotonic() + random.random()
+                    await asyncio.sleep(max(0.0, steady + t - time.monotonic()))
                 writer.write(frame)
                 await writer.drain()
                 await reader.read(65536)  # the ACK (and maybe a PING)
