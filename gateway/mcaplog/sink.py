@@ -26,7 +26,7 @@ from typing import Any, BinaryIO, Literal
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import LIBRARY_IDENTIFIER, CompressionType
 
-from gateway.core import topics
+from gateway.core import heap, topics
 from gateway.core.clock import NS_PER_S, Clock
 from gateway.core.errors import ConfigError, LogError
 from gateway.core.record import Record, dumps_data
@@ -688,6 +688,7 @@ class McapSink:
         self._publish_state(seg, sealed=True, sha256=digest)
         log.info("sealed segment %s (%s; %d messages, %d B)", seg.path, why, seg.messages,
                  seg.durable_bytes)
+        heap.trim()  # what the sealed segment held, freed: back to the OS
 
     def _fsync_file(self, fd: int) -> None:
         """fsync through the injected function (tests simulate power cuts with it)."""

@@ -74,12 +74,18 @@ class ChunkWriter:
         self.chunk_size = chunk_size
         self._compression = compression
         self._compression_name = _COMPRESSION_NAME[compression]
+        # one context for every chunk: zstandard.compress() makes (and frees) one of
+        # ~1 MiB per chunk, once a second; the bytes are the same (level 3, content size)
+        self._zstd = zstandard.ZstdCompressor(level=3) \
+            if compression is CompressionType.ZSTD else None
         self._chunk = bytearray()
         # channel id -> [log_time, offset, log_time, offset, ...] of the open chunk
         self._index: dict[int, list[int]] = {}
         self._schemas: dict[int, Schema] = {}
         self._channels: dict[int, Channel] = {}
-        self._chunk_indexes: list[ChunkIndex] = []
+        # the summary's Chunk Index records, serialised as each chunk closes: ~0.4 kB a
+        # chunk instead of ~2.5 kB of objects (a 10-minute segment held ~1.5 MiB)
+        self._chunk_index_records = bytearray()
         self._attachment_indexes: list[AttachmentIndex] = []
         self._metadata_indexes: list[MetadataIndex] = []
         self._channel_counts: dict[int, int] = {}
@@ -191,18 +197,22 @@ class ChunkWriter:
         builder = RecordBuilder()
         offsets: list[SummaryOffset] = []
 
-        def group(opcode: Opcode, records: Iterable[Schema | Channel | Statistics | ChunkIndex
-                                                    | AttachmentIndex | MetadataIndex]) -> None:
+        def group(opcode: Opcode, records: Iterable[Schema | Channel | Statistics
+                                                    | AttachmentIndex | MetadataIndex]
+                  | bytes) -> None:
             start = builder.count
-            for record in records:
-                record.write(builder)
+            if isinstance(records, bytes):
+                builder.write(records)
+            else:
+                for record in records:
+                    record.write(builder)
             offsets.append(SummaryOffset(group_opcode=opcode, group_start=summary_start + start,
                                          group_length=builder.count - start))
 
         group(Opcode.SCHEMA, self._schemas.values())
         group(Opcode.CHANNEL, self._channels.values())
         group(Opcode.STATISTICS, [self.statistics()])
-        group(Opcode.CHUNK_INDEX, self._chunk_indexes)
+        group(Opcode.CHUNK_INDEX, bytes(self._chunk_index_records))
         group(Opcode.ATTACHMENT_INDEX, self._attachment_indexes)
         group(Opcode.METADATA_INDEX, self._metadata_indexes)
         summary_offset_start = summary_start + builder.count
@@ -246,8 +256,8 @@ class ChunkWriter:
         data = bytes(self._chunk)
         start = min(min(ix[0::2]) for ix in indexes.values())
         end = max(max(ix[0::2]) for ix in indexes.values())
-        if self._compression is CompressionType.ZSTD:
-            compressed = zstandard.compress(data)
+        if self._zstd is not None:
+            compressed = self._zstd.compress(data)
         elif self._compression is CompressionType.LZ4:
             compressed = lz4_frame.compress(data)
         else:
@@ -276,7 +286,7 @@ class ChunkWriter:
             message_count += n // 2
         index_bytes = b"".join(pieces)
         stream.write(index_bytes)
-        self._chunk_indexes.append(ChunkIndex(
+        self._chunk_index_records += _record_bytes(ChunkIndex(
             message_start_time=start, message_end_time=end, chunk_start_offset=chunk_offset,
             chunk_length=chunk_length, message_index_offsets=index_offsets,
             message_index_length=len(index_bytes), compression=self._compression_name,
@@ -299,7 +309,7 @@ class ChunkWriter:
 
 
 def _record_bytes(record: Header | Schema | Channel | Metadata | Attachment | Footer
-                  | DataEnd) -> bytes:
+                  | DataEnd | ChunkIndex) -> bytes:
     """One record serialised by mcap's own record class."""
     builder = RecordBuilder()
     record.write(builder)

@@ -32,6 +32,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from gateway.core import heap
 from gateway.core.backoff import Backoff
 from gateway.core.errors import ConfigError, ProtocolError
 from gateway.mcaplog.layout import file_sha256, software_version
@@ -146,6 +147,7 @@ class UplinkClient:
     _allowance: float = 0.0
     _refill_t: float = 0.0
     _coder: McapCoder = field(default_factory=McapCoder)
+    _zstd: p.ZstdContexts = field(default_factory=p.ZstdContexts)  # kept across connections
     _compression: str = ""  # of the current connection
     _endpoint_index: int = 0  # which of settings.endpoints is tried (or connected) now
     _endpoint: tuple[str, int] = ("", 0)
@@ -278,6 +280,7 @@ class UplinkClient:
                 log.error("uplink %s: %s", s.name, exc)
             self.session.disconnected()
             self._publish_status()
+            heap.trim()  # the connection's buffers and frames, freed: back to the OS
             if self._stopping:
                 break
             if healthy[0] or self.session.healthy:
@@ -325,7 +328,8 @@ class UplinkClient:
             self._carry_out(self.session.handshake(welcome), writer, None)
             assert isinstance(welcome, p.Welcome)
             zstd = welcome.compression == p.COMPRESSION_ZSTD and compression
-            enc = p.FrameEncoder(s.compression_level if zstd else None, s.bulk_level)
+            enc = p.FrameEncoder(s.compression_level if zstd else None, s.bulk_level,
+                                 contexts=self._zstd)
             coded = zstd and welcome.recode and bool(hello.recode)
             self._compression = ("zstd+recode" if coded else "zstd") if zstd else ""
             self._connections += 1
@@ -352,7 +356,7 @@ class UplinkClient:
                     raise exc
         finally:
             if enc is not None:
-                enc.close()  # its zstd contexts go now, not at the next full GC
+                enc.close()  # its streams end; the contexts stay for the next connection
             dec.close()
             writer.close()
             with contextlib.suppress(Exception):

@@ -596,20 +596,52 @@ def compressed_budget(max_frame: int) -> int:
     return max_frame - (max_frame >> 7) - 1024
 
 
+class ZstdContexts:
+    """The zstd compression contexts of one peer, kept across its connections.
+
+    The live (level 16) context is ~5 MiB; made and freed per connection, glibc keeps
+    the freed memory in the thread's arena, where other allocations split it, and the
+    car's RSS moved by megabytes with each reconnect. Each connection starts a new
+    stream on the same context (:meth:`FrameEncoder.close` ends it), one at a time.
+    """
+
+    def __init__(self) -> None:
+        self._made: dict[tuple[int, int], zstandard.ZstdCompressor] = {}
+
+    def __len__(self) -> int:
+        return len(self._made)
+
+    def compressor(self, level: int, window_log: int) -> zstandard.ZstdCompressor:
+        """The context for ``level`` and ``window_log`` (made on first use)."""
+        z = self._made.get((level, window_log))
+        if z is None:
+            # tables sized for the window, not for the level's default (4 MiB, not 33)
+            base = zstandard.ZstdCompressionParameters.from_level(level)
+            params = zstandard.ZstdCompressionParameters.from_level(
+                level, window_log=window_log, hash_log=min(base.hash_log, window_log + 1),
+                chain_log=min(base.chain_log, window_log + 1))
+            z = self._made[(level, window_log)] = zstandard.ZstdCompressor(
+                compression_params=params)
+        return z
+
+
 class FrameEncoder:
     """Messages in, frame bytes out, with the connection's zstd streams when negotiated.
 
     One encoder per connection and direction: compressed frames must reach the peer in
     the order they were encoded (a stream's window spans frames). ``level`` is the live
     stream's zstd level (None: no compression); the bulk stream (``bulk_level``) is made
-    on first use.
+    on first use, on a context of ``contexts`` (a private one when None).
     """
 
     def __init__(self, level: int | None = None, bulk_level: int = DEFAULT_BULK_LEVEL,
-                 window_log: int = ZSTD_WINDOW_LOG_MAX) -> None:
+                 window_log: int = ZSTD_WINDOW_LOG_MAX,
+                 contexts: ZstdContexts | None = None) -> None:
         self.level = level
         self.bulk_level = bulk_level
         self.window_log = min(window_log, ZSTD_WINDOW_LOG_MAX)
+        self._own_contexts = contexts is None
+        self._contexts = ZstdContexts() if contexts is None else contexts
         self._streams: dict[int, Any] = {}
         self.payload_bytes = 0  # before compression
         self.wire_bytes = 0  # frames as sent
@@ -624,20 +656,18 @@ class FrameEncoder:
         if z is None:
             assert self.level is not None
             level = self.level if flag == FLAG_ZSTD else self.bulk_level
-            # tables sized for the window, not for the level's default (4 MiB, not 33)
-            base = zstandard.ZstdCompressionParameters.from_level(level)
-            params = zstandard.ZstdCompressionParameters.from_level(
-                level, window_log=self.window_log,
-                hash_log=min(base.hash_log, self.window_log + 1),
-                chain_log=min(base.chain_log, self.window_log + 1))
-            z = self._streams[flag] = zstandard.ZstdCompressor(
-                compression_params=params).compressobj()
+            # a new frame on the kept context (compressobj resets its session)
+            z = self._streams[flag] = self._contexts.compressor(
+                level, self.window_log).compressobj()
         return z
 
     def close(self) -> None:
-        """Free the zstd contexts now (the connection is over; no more frames)."""
+        """End the streams (the connection is over; no more frames); a private context
+        goes now, not at the next full GC."""
         self._streams.clear()
         self.level = None
+        if self._own_contexts:
+            self._contexts = ZstdContexts()
 
     def encode(self, message: Message, *, max_frame: int = ABSOLUTE_MAX_FRAME,
                compress: bool = False, bulk: bool = False) -> bytes:

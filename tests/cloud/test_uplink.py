@@ -237,6 +237,42 @@ def test_fault_proxy_resets_stalls_and_one_byte_writes(receiver, clients, car_di
     assert proxy.resets >= 1 and client.status()["reconnects"] >= 1
 
 
+def test_reconnects_start_new_streams_on_the_kept_zstd_contexts(receiver, clients, car_dir,
+                                                                 cloud_dir, monkeypatch):
+    """Eight connections of one client make the ~5 MiB live zstd context once (made and
+    freed per connection, glibc kept the freed blocks: RSS grew per reconnect)."""
+    import threading
+
+    import zstandard
+
+    made: list[str] = []
+    real = zstandard.ZstdCompressor
+
+    def counting(*args, **kwargs):
+        made.append(threading.current_thread().name)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(zstandard, "ZstdCompressor", counting)
+    proxy = FaultProxy(receiver.port, seed=11).start()
+    try:
+        log = FakeLog(car_dir, seed=11)
+        client = clients.start(proxy.port, car_dir, log)
+        seg = log.new_segment()
+        for k in range(1, 9):
+            assert wait_for(lambda k=k: client.status()["connections"] >= k, timeout_s=20)
+            log.grow(seg, 5000)  # compressed APPENDs on this connection
+            assert wait_for(lambda: client.status()["acked_bytes"] == seg.stat().st_size,
+                            timeout_s=20)
+            proxy.reset_all()
+        log.seal(seg)
+        assert client.drain(30)
+        assert assert_identical(car_dir, cloud_dir) == 1
+    finally:
+        proxy.stop()
+    assert client.status()["connections"] >= 9
+    assert made.count("uplink-cloud") == 1  # the live stream's; no bulk catch-up here
+
+
 def test_fault_proxy_one_byte_at_a_time(receiver, clients, car_dir, cloud_dir):
     proxy = FaultProxy(receiver.port, seed=7).start()
     try:

@@ -99,3 +99,58 @@ def test_unfinished_file_reads_up_to_the_last_flush(tmp_path) -> None:
         w.add_message(ch, 200, b'{"speed_m_s":2.0}', 200, 11)  # never flushed: lost
     got = list(log_reader.iter_messages(path))
     assert [m.sequence for m in got] == list(range(1, 11))
+
+
+def test_one_zstd_context_for_every_chunk(monkeypatch) -> None:
+    """Chunks are compressed on the writer's one context (zstandard.compress made and
+    freed ~1 MiB per chunk); the bytes stay mcap's Writer's (the test above)."""
+    import zstandard
+
+    made: list[str] = []
+    real_compressor, real_compress = zstandard.ZstdCompressor, zstandard.compress
+
+    def compressor(*args: Any, **kwargs: Any) -> Any:
+        made.append("ZstdCompressor")
+        return real_compressor(*args, **kwargs)
+
+    def compress(*args: Any, **kwargs: Any) -> bytes:
+        made.append("compress")
+        return real_compress(*args, **kwargs)
+
+    monkeypatch.setattr(zstandard, "ZstdCompressor", compressor)
+    monkeypatch.setattr(zstandard, "compress", compress)
+    w = ChunkWriter(io.BytesIO(), chunk_size=1000)
+    w.start()
+    channel = w.register_channel(topic="/a", message_encoding="json", schema_id=0)
+    for i in range(50):
+        w.add_message(channel_id=channel, log_time=i, data=b"{}" * 100, publish_time=i)
+        w.flush()
+    w.finish()
+    assert w.statistics().chunk_count == 50
+    assert made == ["ZstdCompressor"]
+
+
+def test_open_segment_keeps_a_compact_chunk_index() -> None:
+    """What the writer holds per closed chunk (its summary's Chunk Index) is the record's
+    bytes, not objects: a 10-minute segment of 30 channels held ~1.5 MiB, now ~0.25."""
+    import tracemalloc
+
+    w = ChunkWriter(io.BytesIO())
+    w.start()
+    channels = [w.register_channel(topic=f"/t{i}", message_encoding="json", schema_id=0)
+                for i in range(30)]
+    t = 1_800_000_000_000_000_000
+    tracemalloc.start()
+    try:
+        w.flush()
+        before = tracemalloc.get_traced_memory()[0]
+        for _ in range(300):
+            for channel in channels:
+                t += 1000
+                w.add_message(channel_id=channel, log_time=t, data=b"{}", publish_time=t)
+            w.flush()
+        w._stream = io.BytesIO()  # the file's bytes are not the writer's state
+        per_chunk = (tracemalloc.get_traced_memory()[0] - before) / 300
+    finally:
+        tracemalloc.stop()
+    assert per_chunk < 800, per_chunk

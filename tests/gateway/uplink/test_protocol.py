@@ -345,3 +345,28 @@ def test_coder_sends_other_bytes_literal(tmp_path):
     pieces, covered = coder.pieces(SEG, 0, data, lambda o, k: data[o : o + k], 1 << 20)
     assert covered == len(data) and pieces == (p.Literal(data),)
     assert coder.recoded_chunks == 0
+
+
+def test_successive_connections_share_one_zstd_context_per_stream(monkeypatch):
+    """Each connection's encoder starts new streams on the kept contexts: two contexts
+    (live, bulk) over 40 connections, and every connection decodes on its own."""
+    made: list[object] = []
+    real = zstandard.ZstdCompressor
+
+    def counting(*args, **kwargs):
+        made.append(z := real(*args, **kwargs))
+        return z
+
+    monkeypatch.setattr(zstandard, "ZstdCompressor", counting)
+    contexts = p.ZstdContexts()
+    rng = random.Random(8)
+    for conn in range(40):
+        enc = p.FrameEncoder(p.DEFAULT_LEVEL, contexts=contexts)
+        dec = p.FrameDecoder()
+        dec.enable_decompression()
+        sent = [p.Append(SEG, i, rng.randbytes(200) * 20) for i in range(3)]
+        wire = b"".join(enc.encode(m, max_frame=1 << 20, compress=True, bulk=i == conn % 3)
+                        for i, m in enumerate(sent))
+        assert dec.feed(wire) == sent and dec.error is None
+        enc.close()
+    assert len(made) == 2 and len(contexts) == 2
