@@ -50,6 +50,9 @@ SEQUENCE_LIMIT = 2**32  # MCAP sequence is a u32; it wraps to 1, never to 0 (0 =
 # docs/LOGGING.md, "Segment rules" 6: the flush timer, not the chunk size, bounds loss
 CHUNK_SIZE = 1024 * 1024
 MAX_RETRY_BACKOFF_S = 60.0
+# While refusing (disk under the floor), how often to look for freed space: a look scans
+# the vehicle's whole log, too much to do for every record refused.
+REFUSING_RECHECK_S = 0.1
 _U64_LIMIT = 2**64
 # What a car file may choose ([logging] fsync, compression); the config reads these types.
 FsyncPolicy = Literal["every_flush", "interval", "never"]
@@ -346,7 +349,8 @@ class McapSink:
             return
         topic, log_ns, publish_ns, payload = prepared
         if self._refusing is not None:
-            self._service_retention()
+            if self._clock.monotonic_ns() >= self._retention_due_ns:
+                self._service_retention()
             if self._refusing is not None:
                 with self._lock:
                     self._stats.refused += 1
@@ -724,6 +728,9 @@ class McapSink:
         elif not refuse and self._refusing is not None:
             log.warning("logger accepts data again (%s)", note or "space freed")
         self._refusing = note if refuse else None
+        if refuse:  # look again soon for freed space, not for every record refused
+            self._retention_due_ns = self._clock.monotonic_ns() + min(
+                self._retention_check_ns, int(REFUSING_RECHECK_S * NS_PER_S))
 
     def _fail(self, seg: _Segment, exc: OSError, during: str) -> None:
         """The fsyncgate rule: never retry, never call it durable, move to a new segment."""
