@@ -2,28 +2,16 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from twin_runtime import hppc
+from twin_runtime.cell_data import CellRecord as Rec
 
 DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "battery"
 needs_data = pytest.mark.skipif(not DATA.is_dir(), reason=f"cell data folder {DATA} absent")
-
-
-@dataclass
-class Rec:
-    """A record built in the test (same fields as cell_data.CellRecord)."""
-
-    name: str
-    t_s: np.ndarray
-    current_a: np.ndarray
-    voltage_v: np.ndarray
-    temperature_c: np.ndarray
-    discharged_ah: np.ndarray
 
 
 TRUE = {"r0": 0.020, "rf": 0.008, "tauf": 0.2, "r1": 0.010, "tau1": 8.0, "r2": 0.025,
