@@ -9,9 +9,16 @@ import numpy as np
 import pytest
 
 from drivers.daq import stream_protocol as sp
+from drivers.daq.timing import ScanTimeline
 from firmware_mocks.plant import VehiclePlant
 from firmware_mocks.scenario import parse_scenario
 from tests.integration.conftest import cat, wait_for_ports
+
+# How far a published scan period may be from nominal by the timeline's design: the fitted
+# rate within max_rate_error, each block's period slewed within max_slew of it (a short
+# segment after a replug slews most while its first blocks' latency settles).
+_TL = ScanTimeline(200.0)
+PERIOD_REL = (1 + _TL.max_rate_error) * (1 + _TL.max_slew) - 1 + 1e-6
 
 pytestmark = pytest.mark.integration
 
@@ -61,7 +68,7 @@ def _check_volts_timing(volts):
         n = len(da["volts"])
         assert db["first_index"] == da["first_index"] + n
         assert b["t_ns"] - a["t_ns"] == pytest.approx(n * da["period_ns"], abs=2)
-        assert da["period_ns"] == pytest.approx(1e9 / 200, rel=2.1e-3)
+        assert da["period_ns"] == pytest.approx(1e9 / 200, rel=PERIOD_REL)
 
 
 def test_values_timing_and_an_overrun_segment(procs, tmp_path):
