@@ -36,6 +36,17 @@ CELL_R0_PRIOR_OHM = 0.035
 CELL_CAPACITY_PRIOR_AH = 2.9
 
 
+def _interp(x: float, xs: tuple[float, ...], ys: tuple[float, ...]) -> float:
+    """ys at x by linear interpolation on increasing xs, clamped to the ends (the OCV
+    table both ways: E(SOC) and, the table being monotonic, SOC(E))."""
+    if x <= xs[0]:
+        return ys[0]
+    if x >= xs[-1]:
+        return ys[-1]
+    i = bisect_right(xs, x) - 1
+    return ys[i] + (x - xs[i]) / (xs[i + 1] - xs[i]) * (ys[i + 1] - ys[i])
+
+
 def capacity_ah(energy_kwh: float, nominal_voltage_v: float) -> float:
     """C_N in Ah from a capacity in kWh and the pack's nominal voltage (A.4)."""
     if nominal_voltage_v <= 0:
@@ -107,24 +118,11 @@ class EcmParams:
 
     def soc_of_ocv(self, ocv_v: float) -> float:
         """OCV⁻¹: the SOC whose open-circuit voltage is ``ocv_v`` (clamped to the table)."""
-        xs, ys = self.ocv_soc, self.ocv_v
-        if ocv_v <= ys[0]:
-            return xs[0]
-        if ocv_v >= ys[-1]:
-            return xs[-1]
-        i = min(max(bisect_right(ys, ocv_v) - 1, 0), len(ys) - 2)
-        return xs[i] + (ocv_v - ys[i]) / (ys[i + 1] - ys[i]) * (xs[i + 1] - xs[i])
+        return _interp(ocv_v, self.ocv_v, self.ocv_soc)
 
     def ocv(self, soc: float) -> float:
         """E(SOC) by linear interpolation (clamped)."""
-        xs, ys = self.ocv_soc, self.ocv_v
-        if soc <= xs[0]:
-            return ys[0]
-        if soc >= xs[-1]:
-            return ys[-1]
-        i = bisect_right(xs, soc) - 1
-        f = (soc - xs[i]) / (xs[i + 1] - xs[i])
-        return ys[i] + f * (ys[i + 1] - ys[i])
+        return _interp(soc, self.ocv_soc, self.ocv_v)
 
     def ocv_array(self, soc: np.ndarray) -> np.ndarray:
         """Vectorised :meth:`ocv`."""
