@@ -2,17 +2,26 @@
 the measured battery current (eq. 7–8), and corrected towards OCV⁻¹ of the voltage by a
 scalar Kalman filter (docs/TWIN.md, "State of charge").
 
-The start: over the first ``window_s`` of the drive the (voltage, battery current) samples
-are fitted by V = E₀ − I·R (a ridge fit, R pulled to its prior when the current does not
-vary), so a car that pulls away at once still gets its OCV; at rest the fit is the rest
-voltage itself. The source says which it was, or that it could not (no voltage, or one
-outside the pack's OCV range).
+The start: the first seconds of (voltage, battery current) samples are fitted by
+V = E₀ − slope·ΔSOC − I·R₀ − u₁, with ΔSOC what was counted since the first sample and u₁
+the RC branch (R₁, τ₁) driven by the measured current from relaxed at the first sample
+(the gateway powers up with the car). It is a ridge fit, R₀ and R₁ pulled to their priors
+when the current does not vary, so a car that pulls away at once still gets its OCV; at
+rest the fit is the rest voltage itself. The window is ``window_s`` (5 s) and grows, up to
+``max_window_s`` (60 s), until the fit alone pins the SOC to ``fit_sigma`` (half a point):
+a current that hardly varies leaves R₀ and E₀ tied (sweep-007: 6.4–7.8 A over 5 s, the fit
+±1.3 points), the pull-away that follows separates them. Without the branch a current
+rising over the window read its charging as resistance (E₀ 0.18 V high there, 1.5 points).
+The source says which it was, or that it could not (no voltage, or one outside the pack's
+OCV range).
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+
+import numpy as np
 
 from twin_runtime.battery import EcmParams
 
@@ -34,21 +43,25 @@ class SocEstimator:
     """SOC with its variance: :meth:`sample` during the start window, then :meth:`count`
     every step and :meth:`correct` where the voltage carries information."""
 
-    __slots__ = ("_counted_as", "_samples", "_t0_s", "corrections", "ecm", "initial_soc",
-                 "quiet_after_s", "quiet_s", "r0_prior_ohm", "sigma_cell_v", "soc", "start",
-                 "var", "window_s")
+    __slots__ = ("_counted_as", "_next_check_s", "_samples", "_t0_s", "corrections", "ecm",
+                 "fit_sigma", "initial_soc", "max_window_s", "quiet_after_s", "quiet_s",
+                 "r0_prior_ohm", "sigma_cell_v", "soc", "start", "var", "window_s")
 
     def __init__(self, ecm: EcmParams, *, initial_soc: float | None = None,
-                 window_s: float = 5.0, sigma_cell_v: float = 0.015,
-                 series_cells: int | None = None, quiet_after_s: float = 120.0) -> None:
+                 window_s: float = 5.0, max_window_s: float = 60.0, fit_sigma: float = 0.005,
+                 sigma_cell_v: float = 0.015, series_cells: int | None = None,
+                 quiet_after_s: float = 120.0) -> None:
         self.ecm = ecm
         self.initial_soc = initial_soc
         self.window_s = window_s
+        self.max_window_s = max(max_window_s, window_s)
+        self.fit_sigma = fit_sigma
+        self._next_check_s = -math.inf
         # voltage model error per pack (≈ 15 mV a cell: R, RC and curve errors)
         cells = series_cells or max(1, round(ecm.ocv_v[len(ecm.ocv_v) // 2] / 3.7))
         self.sigma_cell_v = sigma_cell_v * cells
         self.r0_prior_ohm = ecm.r0_ohm
-        self._samples: list[tuple[float, float, float]] = []  # (v, i, speed)
+        self._samples: list[tuple[float, float, float, float]] = []  # (t, v, i, speed)
         self._t0_s: float | None = None
         self._counted_as = 0.0
         self.start: SocStart | None = None
@@ -72,20 +85,33 @@ class SocEstimator:
             return
         if self._t0_s is None:
             self._t0_s = t_s
-        if t_s - self._t0_s <= self.window_s:
-            self._samples.append((voltage_v, current_a, speed_m_s))
+        if t_s - self._t0_s <= self.max_window_s:
+            self._samples.append((t_s, voltage_v, current_a, speed_m_s))
 
     def provisional(self) -> None:
         """Before the window closes: OCV⁻¹ of the first sample, IR-compensated by the prior R."""
         if self.start is not None or not self._samples:
             return
-        v, i, _ = self._samples[0]
+        _, v, i, _ = self._samples[0]
         self.soc = self.ecm.soc_of_ocv(v + i * self.r0_prior_ohm)
         self.soc -= self._counted_as / (3600.0 * self.ecm.capacity_ah)
 
     def ready(self, t_s: float) -> bool:
-        """True once the start window is over (then :meth:`finish_start` may run)."""
-        return self.start is None and self._t0_s is not None and t_s - self._t0_s > self.window_s
+        """True once the start window is over (then :meth:`finish_start` may run): after
+        ``window_s`` once the fit pins SOC to ``fit_sigma`` (checked once a second), at
+        ``max_window_s`` whatever it says."""
+        if self.start is not None or self._t0_s is None:
+            return False
+        elapsed = t_s - self._t0_s
+        if elapsed <= self.window_s:
+            return False
+        if elapsed > self.max_window_s:
+            return True
+        if t_s < self._next_check_s:
+            return False
+        self._next_check_s = t_s + 1.0
+        e0, _, _, var_e0 = self._ridge_fit()
+        return math.sqrt(var_e0) <= self.fit_sigma * self._slope_at(e0)
 
     def finish_start(self) -> SocStart:
         """Fit the start window's samples and set SOC (minus what was counted since)."""
@@ -103,39 +129,61 @@ class SocEstimator:
             return SocStart(0.5, 0.3, "unknown", "no bus voltage in the first "
                             f"{self.window_s:g} s")
         n = len(self._samples)
-        r_prior = self.r0_prior_ohm
-        sv, sb = 0.05, max(r_prior, 1e-3)  # V per sample; R prior ±100 %
-        # ridge normal equations for (E0, R) in V = E0 − I·R
-        s1 = s_i = s_ii = s_v = s_iv = 0.0
-        for v, i, _ in self._samples:
-            s1 += 1.0
-            s_i += i
-            s_ii += i * i
-            s_v += v
-            s_iv += i * v
-        w = 1.0 / sv**2
-        a11, a12, a22 = w * s1, -w * s_i, w * s_ii + 1.0 / sb**2
-        b1, b2 = w * s_v, -w * s_iv + r_prior / sb**2
-        det = a11 * a22 - a12 * a12
-        e0 = (b1 * a22 - a12 * b2) / det
-        r = (a11 * b2 - a12 * b1) / det
-        var_e0 = a22 / det
+        e0, r0, r1, var_e0 = self._ridge_fit()
         ocv = self.ecm.ocv_v
         if not 0.97 * ocv[0] <= e0 <= 1.03 * ocv[-1]:
             return SocStart(0.5, 0.3, "unknown", f"start voltage {e0:.1f} V outside the "
                             f"pack's OCV range {ocv[0]:.1f}–{ocv[-1]:.1f} V")
         soc = self.ecm.soc_of_ocv(e0)
-        slope = max(self.ecm.ocv_slope(soc), 1e-3)
-        i_max = max(abs(i) for _, i, _ in self._samples)
-        moving = max(sp for _, _, sp in self._samples) > 0.5
+        slope = self._slope_at(e0)
+        i_max = max(abs(i) for _, _, i, _ in self._samples)
+        moving = max(sp for _, _, _, sp in self._samples) > 0.5
         rest = i_max < 0.02 * self.ecm.capacity_ah and not moving
-        # the fit's own spread, the voltage model's, and the curve's (2 % of SOC)
-        sigma = math.sqrt(var_e0 / slope**2 + (self.sigma_cell_v / slope) ** 2 + 0.01**2)
+        # the fit's own spread, the voltage model's, the curve's (2 % of SOC), and the
+        # branch's start: relaxed is assumed, anything up to I·R1 charged is possible
+        unrelaxed_v = abs(self._samples[0][2]) * max(r1, 0.0) / math.sqrt(12.0)
+        sigma = math.sqrt((var_e0 + unrelaxed_v**2) / slope**2
+                          + (self.sigma_cell_v / slope) ** 2 + 0.01**2)
         if rest:
             return SocStart(soc, sigma, "rest_ocv", f"{n} samples at rest, E0 {e0:.2f} V")
         return SocStart(soc, sigma, "loaded_ocv",
-                        f"not at rest (up to {i_max:.1f} A): E0 {e0:.2f} V = V + I·R, "
-                        f"R fitted {r * 1e3:.0f} mΩ over {n} samples")
+                        f"not at rest (up to {i_max:.1f} A): E0 {e0:.2f} V = V + I·R0 + u1, "
+                        f"R0 fitted {r0 * 1e3:.0f} mΩ, R1 {r1 * 1e3:.0f} mΩ (τ1 "
+                        f"{self.ecm.tau1_s:.0f} s) over {n} samples")
+
+    def _slope_at(self, e0_v: float) -> float:
+        """dOCV/dSOC at the SOC whose OCV is ``e0_v`` (floored: flat curves read as 1 mV)."""
+        return max(self.ecm.ocv_slope(self.ecm.soc_of_ocv(e0_v)), 1e-3)
+
+    def _ridge_fit(self) -> tuple[float, float, float, float]:
+        """(E0, R0, R1, var E0) of V + slope·ΔSOC = E0 − I·R0 − R1·x, x the current
+        low-passed by τ1 from zero at the first sample, ΔSOC counted from it (the slope at
+        the fitted E0, one refinement); R0 and R1 each pulled to their prior ±100 %."""
+        t = np.array([r[0] for r in self._samples])
+        v = np.array([r[1] for r in self._samples])
+        i = np.array([r[2] for r in self._samples])
+        x = np.zeros_like(i)
+        counted = np.zeros_like(i)  # SOC counted since the first sample
+        per_as = self.ecm.coulombic_efficiency / (3600.0 * self.ecm.capacity_ah)
+        for k in range(1, len(i)):
+            dt = max(t[k] - t[k - 1], 0.0)
+            a = math.exp(-dt / self.ecm.tau1_s)
+            x[k] = a * x[k - 1] + (1.0 - a) * i[k - 1]
+            counted[k] = counted[k - 1] + i[k - 1] * dt * per_as
+        sv = 0.05  # V per sample
+        priors = (max(self.r0_prior_ohm, 1e-4), max(self.ecm.r1_ohm, 1e-4))
+        design = np.column_stack([np.ones_like(i), -i, -x])
+        h = design.T @ design / sv**2
+        h[1, 1] += 1.0 / priors[0] ** 2
+        h[2, 2] += 1.0 / priors[1] ** 2
+        slope = 0.0
+        for _ in range(2):
+            b = design.T @ (v + slope * counted) / sv**2
+            b[1] += 1.0 / priors[0]
+            b[2] += 1.0 / priors[1]
+            e0, r0, r1 = np.linalg.solve(h, b)
+            slope = self._slope_at(float(e0))
+        return float(e0), float(r0), float(r1), float(np.linalg.inv(h)[0, 0])
 
     def count(self, current_a: float, dt_s: float, q_per_s: float = 1e-5**2) -> None:
         """Eq. 8 on the measured battery current (discharge positive)."""

@@ -37,6 +37,52 @@ def test_a_car_pulling_away_gets_its_ocv_from_the_ir_fit() -> None:
     assert est.soc == pytest.approx(0.45, abs=0.01)
 
 
+def _pull_away(soc0: float, seconds: float, noise_v: float = 0.05
+               ) -> list[tuple[float, float, float, float]]:
+    """sweep-007's start at 10 Hz: a cold pack near full (R0 0.11, R1 0.074 Ω, τ1 40 s:
+    not the twin's priors), relaxed at the first sample, 6.4 -> 7.8 A over the first 5 s,
+    then a 20 s pull-away to 30 A and a 15 A cruise; the OCV falls with what is drawn."""
+    import math
+    import random
+    rng = random.Random(7)
+    r0, r1, tau, q_as = 0.11, 0.074, 40.0, 29.0 * 3600
+    out, u1, soc = [], 0.0, soc0
+    for k in range(int(seconds * 10) + 1):
+        t = k * 0.1
+        i = (6.4 + 1.4 * t / 5 if t < 5 else 7.8 + 22.2 * (t - 5) / 20 if t < 25 else 15.0)
+        v = PACK.ocv(soc) - i * r0 - u1 + rng.gauss(0.0, noise_v)
+        out.append((t, v, i, min(t, 25.0) * 0.4))
+        a = math.exp(-0.1 / tau)
+        u1 = a * u1 + (1 - a) * r1 * i
+        soc -= i * 0.1 / q_as
+    return out
+
+
+def test_the_window_grows_until_the_fit_pins_the_soc() -> None:
+    """A current that hardly varies over the first 5 s ties R0 to E0 (the fit ±1.3 points
+    on sweep-007); the window grows through the pull-away and the start lands on the truth,
+    the RC branch's charging not read as resistance."""
+    samples = _pull_away(0.93, 60.0)
+    est = SocEstimator(PACK, series_cells=30)
+    for t, v, i, speed in samples:
+        est.sample(t, v, i, speed)
+        est.count(i, 0.1)
+        if est.ready(t):
+            break
+    assert 5.0 < t <= 60.0
+    s = est.finish_start()
+    assert s.source == "loaded_ocv" and "u1" in s.detail
+    assert s.soc == pytest.approx(0.93, abs=0.005)
+    # the same samples stopped at 5 s, as the window used to: a point off or more
+    short = SocEstimator(PACK, series_cells=30, max_window_s=5.0)
+    for t, v, i, speed in samples[:51]:
+        short.sample(t, v, i, speed)
+    assert short.ready(5.05)
+    early = short.finish_start()
+    assert abs(early.soc - 0.93) > 0.01
+    assert s.sigma < early.sigma
+
+
 def test_it_says_when_it_cannot() -> None:
     est = SocEstimator(PACK, series_cells=30)
     assert est.ready(0.0) is False

@@ -180,13 +180,15 @@ def test_soc_from_the_pack_the_car_file_describes() -> None:
     cfg = TwinConfig(battery_kwh=3.0, battery_series_cells=30, battery_capacity_ah=29.0,
                      battery_cell="ncr18650pf")
     tw = Twin(cfg)
-    for rec in synthetic_records(30.0, voltage_v=v, bus_power_w=12.0 * v + 650.0):
+    # a current that never varies cannot tell R from E0: the start window runs to its
+    # 60 s limit and then takes R from its priors
+    for rec in synthetic_records(70.0, voltage_v=v, bus_power_w=12.0 * v + 650.0):
         tw.on_record(*rec)
     p = tw.params()
     assert p["battery_capacity_ah"] == 29.0
     assert p["soc_initial_source"] in ("rest_ocv", "loaded_ocv")
     assert p["soc_initial"] == pytest.approx(0.40, abs=0.03)
-    assert tw.state()["soc"] == pytest.approx(0.40 - 12.0 * 30 / 3600 / 29.0, abs=0.03)
+    assert tw.state()["soc"] == pytest.approx(0.40 - 12.0 * 70 / 3600 / 29.0, abs=0.03)
     # without the build the pack is a generic 96 V guess that reads 108 V as nearly full:
     # the 0.89 against a true 0.48
     guessed = Twin(TwinConfig(battery_kwh=3.0))
