@@ -19,7 +19,7 @@ demo: $(STAMP)
 	$(VENV)/bin/sungate demo
 
 # Two workers (pytest-xdist): most tests wait on real processes and sockets, and CI has
-# two cores; the suite takes ~6 minutes instead of ~9.
+# two cores. The suite: 595 s of pytest on a quiet 2-core host (fresh clone, 2026-12-21).
 test: $(STAMP) system-packages
 	$(PY) -m pytest -q -n 2 -m "not soak"
 
