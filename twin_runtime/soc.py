@@ -24,6 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from twin_runtime.battery import EcmParams
+from twin_runtime.cell_ecm import linear_recurrence
 
 #: Sources of the initial SOC, as /twin/params ``soc_initial_source`` reports them.
 SOURCES = ("configured", "rest_ocv", "loaded_ocv", "unknown")
@@ -162,14 +163,11 @@ class SocEstimator:
         t = np.array([r[0] for r in self._samples])
         v = np.array([r[1] for r in self._samples])
         i = np.array([r[2] for r in self._samples])
-        x = np.zeros_like(i)
-        counted = np.zeros_like(i)  # SOC counted since the first sample
+        dt = np.maximum(np.diff(t), 0.0)
+        a = np.exp(-dt / self.ecm.tau1_s)
+        x = linear_recurrence(a, (1.0 - a) * i[:-1])  # the branch's current, from zero
         per_as = self.ecm.coulombic_efficiency / (3600.0 * self.ecm.capacity_ah)
-        for k in range(1, len(i)):
-            dt = max(t[k] - t[k - 1], 0.0)
-            a = math.exp(-dt / self.ecm.tau1_s)
-            x[k] = a * x[k - 1] + (1.0 - a) * i[k - 1]
-            counted[k] = counted[k - 1] + i[k - 1] * dt * per_as
+        counted = np.concatenate(([0.0], np.cumsum(i[:-1] * dt))) * per_as  # SOC since
         sv = 0.05  # V per sample
         priors = (max(self.r0_prior_ohm, 1e-4), max(self.ecm.r1_ohm, 1e-4))
         design = np.column_stack([np.ones_like(i), -i, -x])

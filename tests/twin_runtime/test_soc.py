@@ -3,6 +3,9 @@ correct towards OCV only once the current has been low."""
 
 from __future__ import annotations
 
+import math
+import random
+
 import pytest
 
 from twin_runtime.battery import EcmParams
@@ -42,8 +45,6 @@ def _pull_away(soc0: float, seconds: float, noise_v: float = 0.05
     """sweep-007's start at 10 Hz: a cold pack near full (R0 0.11, R1 0.074 Ω, τ1 40 s:
     not the twin's priors), relaxed at the first sample, 6.4 -> 7.8 A over the first 5 s,
     then a 20 s pull-away to 30 A and a 15 A cruise; the OCV falls with what is drawn."""
-    import math
-    import random
     rng = random.Random(7)
     r0, r1, tau, q_as = 0.11, 0.074, 40.0, 29.0 * 3600
     out, u1, soc = [], 0.0, soc0
